@@ -1,0 +1,36 @@
+//! One module per `robust-wam` subcommand; [`Cli`] is the clap entry point.
+
+use clap::{Parser, Subcommand};
+
+/// Post-train video World-Action Models with Robust-WAM.
+#[derive(Debug, Parser)]
+#[command(name = "robust-wam", version, about, long_about = None)]
+pub struct Cli {
+    #[command(subcommand)]
+    command: Command,
+}
+
+#[derive(Debug, Subcommand)]
+enum Command {
+    /// Run the frozen DINOv3 teacher over a LeRobot dataset and write its CLS targets.
+    ExtractTargets,
+    /// Post-train a WAM with L_WAM + λ_align·L_align (not yet built).
+    Finetune,
+    /// Write a pruned inference checkpoint without teacher or alignment head (not yet built).
+    Export,
+}
+
+impl Cli {
+    /// Run the parsed subcommand.
+    pub fn run(self) -> anyhow::Result<()> {
+        match self.command {
+            Command::ExtractTargets => anyhow::bail!("extract-targets: in progress"),
+            Command::Finetune => anyhow::bail!(
+                "`finetune` is not yet built: it lands with the Robust-WAM post-training issue"
+            ),
+            Command::Export => anyhow::bail!(
+                "`export` is not yet built: it lands with the Robust-WAM post-training issue"
+            ),
+        }
+    }
+}

@@ -1,0 +1,17 @@
+//! robust-wam: post-train video World-Action Models (WAMs) for robot manipulation with the
+//! Robust-WAM method (semantic foresight queries aligned to a frozen DINOv3 teacher).
+//!
+//! Layout (one place per concept):
+//! - [`hub`]: where weights come from (local directory, Hugging Face repo id, offline cache).
+//! - [`teacher`]: the frozen DINOv3 ViT teacher and its exact preprocessing.
+//! - [`data`]: the LeRobot dataset reader (v2.1 / v3.0 metadata, parquet, images, video).
+//! - [`targets`]: the on-disk format of extracted teacher targets (shards + manifest).
+//! - [`commands`]: one module per `robust-wam` subcommand.
+//! - [`util`]: small shared helpers (atomic writes, hashing, progress).
+
+pub mod commands;
+pub mod data;
+pub mod hub;
+pub mod targets;
+pub mod teacher;
+pub mod util;

@@ -1,0 +1,1 @@
+//! The frozen DINOv3 teacher and its preprocessing.
