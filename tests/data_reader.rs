@@ -590,3 +590,41 @@ fn error_video_wrapped_with_episode_and_camera() -> Result {
     );
     Ok(())
 }
+
+/// Episode indices are `episode_index` values, not positions: with episode 4 missing from the
+/// table, 4 is out of range (the message says there are gaps) and 5 still reads its own file.
+#[test]
+fn episode_indices_with_gaps() -> Result {
+    let (_tmp, root) = broken_copy("mw-v21-video")?;
+    let p = root.join("meta/episodes.jsonl");
+    let text: String = std::fs::read_to_string(&p)?
+        .lines()
+        .filter(|l| !l.contains("\"episode_index\": 4,"))
+        .map(|l| format!("{l}\n"))
+        .collect();
+    std::fs::write(&p, text)?;
+    let ds = LeRobotDataset::open(&root)?;
+    assert_eq!(ds.episodes().len(), 8);
+    assert_eq!(ds.total_frames(), 552 - LENGTHS[4]);
+    let err = ds.column_f32(4, "action").unwrap_err();
+    assert!(matches!(
+        err,
+        DataError::EpisodeOutOfRange {
+            episode: 4,
+            count: 8,
+            ..
+        }
+    ));
+    assert!(err.to_string().contains("gaps"), "{err}");
+    let full = LeRobotDataset::open(&fixture("mw-v21-video"))?;
+    assert_eq!(ds.column_f32(5, "action")?, full.column_f32(5, "action")?);
+    assert_eq!(ds.episode(5)?.length, LENGTHS[5]);
+    Ok(())
+}
+
+#[test]
+fn dataset_is_send_and_sync() {
+    fn check<T: Send + Sync>() {}
+    check::<LeRobotDataset>();
+    check::<DataError>();
+}

@@ -229,3 +229,31 @@ pub(crate) fn field_strings(f: &Field) -> Option<Vec<String>> {
         _ => None,
     }
 }
+
+#[cfg(test)]
+mod tests {
+    // (`List` cannot be built outside the parquet crate; list columns are covered by
+    // tests/data_reader.rs on the real fixture files.)
+    use super::*;
+
+    #[test]
+    fn scalars_widen_and_reject_non_numbers() {
+        let mut out = Vec::new();
+        for f in [
+            Field::Float(1.5),
+            Field::Double(2.0),
+            Field::Long(-3),
+            Field::Bool(true),
+            Field::Int(7),
+        ] {
+            assert!(push_numbers(&f, &mut out));
+        }
+        assert_eq!(out, [1.5, 2.0, -3.0, 1.0, 7.0]);
+        assert!(!push_numbers(&Field::Str("x".into()), &mut out));
+        assert!(!push_numbers(&Field::Null, &mut out));
+        assert_eq!(field_strings(&Field::Str("a".into())), None);
+        assert_eq!(field_i64(&Field::UInt(5)), Some(5));
+        assert_eq!(field_i64(&Field::ULong(u64::MAX)), None);
+        assert_eq!(field_f64(&Field::Float(0.25)), Some(0.25));
+    }
+}
