@@ -1,1 +1,228 @@
-//! Small shared helpers: atomic file writes, hashing.
+//! Small shared helpers: atomic file writes, hashing, progress reporting.
+
+use std::fs;
+use std::io::{self, Read, Write};
+use std::path::{Path, PathBuf};
+use std::time::{Duration, Instant};
+
+use sha2::{Digest, Sha256};
+
+/// The temporary name a file is written under before [`atomic_write`] renames it into place:
+/// `.<name>.partial` in the same directory, so a reader never mistakes it for a finished file.
+pub fn partial_path(path: &Path) -> PathBuf {
+    let name = path
+        .file_name()
+        .map(|n| n.to_string_lossy().into_owned())
+        .unwrap_or_default();
+    path.with_file_name(format!(".{name}.partial"))
+}
+
+/// Whether `path` names a temporary file written by [`atomic_write`].
+pub fn is_partial_path(path: &Path) -> bool {
+    path.file_name()
+        .map(|n| {
+            let n = n.to_string_lossy();
+            n.starts_with('.') && n.ends_with(".partial")
+        })
+        .unwrap_or(false)
+}
+
+/// Write a file atomically: `write` fills a temporary file next to `path`, which is synced and
+/// then renamed over `path`. A crash at any point leaves either the old file or the new one,
+/// never a half-written file under the final name.
+pub fn atomic_write_with(
+    path: &Path,
+    write: impl FnOnce(&Path) -> io::Result<()>,
+) -> io::Result<()> {
+    let tmp = partial_path(path);
+    let result = (|| {
+        write(&tmp)?;
+        fs::File::open(&tmp)?.sync_all()?;
+        fs::rename(&tmp, path)?;
+        if let Some(dir) = path.parent() {
+            // Persist the rename itself; not every platform lets a directory be opened.
+            if let Ok(d) = fs::File::open(if dir.as_os_str().is_empty() {
+                Path::new(".")
+            } else {
+                dir
+            }) {
+                let _ = d.sync_all();
+            }
+        }
+        Ok(())
+    })();
+    if result.is_err() {
+        let _ = fs::remove_file(&tmp);
+    }
+    result
+}
+
+/// Write `bytes` to `path` atomically (see [`atomic_write_with`]).
+pub fn atomic_write(path: &Path, bytes: &[u8]) -> io::Result<()> {
+    atomic_write_with(path, |tmp| {
+        let mut f = fs::File::create(tmp)?;
+        f.write_all(bytes)?;
+        f.flush()
+    })
+}
+
+/// SHA-256 of a file's bytes, as lowercase hex.
+pub fn sha256_file(path: &Path) -> io::Result<String> {
+    let mut f = fs::File::open(path)?;
+    let mut hasher = Sha256::new();
+    let mut buf = vec![0u8; 1 << 20];
+    loop {
+        let n = f.read(&mut buf)?;
+        if n == 0 {
+            break;
+        }
+        hasher.update(&buf[..n]);
+    }
+    Ok(hex(&hasher.finalize()))
+}
+
+/// SHA-256 of a byte string, as lowercase hex.
+pub fn sha256_bytes(bytes: &[u8]) -> String {
+    hex(&Sha256::digest(bytes))
+}
+
+fn hex(bytes: &[u8]) -> String {
+    bytes.iter().map(|b| format!("{b:02x}")).collect()
+}
+
+/// Progress of a long job: an indicatif bar when stderr is a terminal, otherwise a plain line
+/// every `interval` (default 10 s) so logs of batch jobs stay readable.
+pub struct Progress {
+    label: String,
+    unit: String,
+    total: u64,
+    done: u64,
+    start: Instant,
+    last_line: Instant,
+    interval: Duration,
+    bar: Option<indicatif::ProgressBar>,
+}
+
+impl Progress {
+    /// A reporter for `total` items of `unit` (e.g. "frames"), starting at `already_done`.
+    pub fn new(label: &str, unit: &str, total: u64, already_done: u64) -> Self {
+        use std::io::IsTerminal;
+        let bar = if io::stderr().is_terminal() {
+            let bar = indicatif::ProgressBar::new(total);
+            bar.set_style(
+                indicatif::ProgressStyle::with_template(&format!(
+                    "{label} [{{elapsed_precise}}] {{wide_bar}} {{pos}}/{{len}} {unit} \
+                     ({{per_sec}}, ETA {{eta}}) {{msg}}"
+                ))
+                .expect("valid progress template"),
+            );
+            bar.set_position(already_done);
+            Some(bar)
+        } else {
+            None
+        };
+        let now = Instant::now();
+        Progress {
+            label: label.to_string(),
+            unit: unit.to_string(),
+            total,
+            done: already_done,
+            start: now,
+            last_line: now,
+            interval: Duration::from_secs(10),
+            bar,
+        }
+    }
+
+    /// Set the interval between plain log lines (non-TTY mode).
+    pub fn with_interval(mut self, interval: Duration) -> Self {
+        self.interval = interval;
+        self
+    }
+
+    /// Print a message without breaking the bar.
+    pub fn println(&self, msg: &str) {
+        match &self.bar {
+            Some(bar) => bar.println(msg),
+            None => eprintln!("{msg}"),
+        }
+    }
+
+    /// Add `n` finished items; `initial` items done before this run are excluded from the rate.
+    pub fn inc(&mut self, n: u64, initial: u64) {
+        self.done += n;
+        if let Some(bar) = &self.bar {
+            bar.inc(n);
+        } else if self.last_line.elapsed() >= self.interval {
+            self.last_line = Instant::now();
+            eprintln!("{}", self.line(initial));
+        }
+    }
+
+    fn line(&self, initial: u64) -> String {
+        let secs = self.start.elapsed().as_secs_f64().max(1e-9);
+        let rate = (self.done.saturating_sub(initial)) as f64 / secs;
+        let left = self.total.saturating_sub(self.done) as f64;
+        let eta = if rate > 0.0 {
+            format!("{:.0}s", left / rate)
+        } else {
+            "?".to_string()
+        };
+        let pct = if self.total > 0 {
+            100.0 * self.done as f64 / self.total as f64
+        } else {
+            100.0
+        };
+        format!(
+            "{}: {}/{} {} ({pct:.1}%), {rate:.1} {}/s, ETA {eta}",
+            self.label, self.done, self.total, self.unit, self.unit
+        )
+    }
+
+    /// Finish the bar (or print a last line).
+    pub fn finish(&self, initial: u64) {
+        match &self.bar {
+            Some(bar) => bar.finish(),
+            None => eprintln!("{}", self.line(initial)),
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn atomic_write_replaces_and_leaves_no_partial() {
+        let dir = tempfile::tempdir().unwrap();
+        let p = dir.path().join("a.json");
+        atomic_write(&p, b"one").unwrap();
+        atomic_write(&p, b"two").unwrap();
+        assert_eq!(fs::read(&p).unwrap(), b"two");
+        assert!(!partial_path(&p).exists());
+        assert!(is_partial_path(&partial_path(&p)));
+        assert!(!is_partial_path(&p));
+    }
+
+    #[test]
+    fn failed_write_keeps_old_file() {
+        let dir = tempfile::tempdir().unwrap();
+        let p = dir.path().join("a.json");
+        atomic_write(&p, b"old").unwrap();
+        let err = atomic_write_with(&p, |tmp| {
+            fs::write(tmp, b"half")?;
+            Err(io::Error::other("boom"))
+        });
+        assert!(err.is_err());
+        assert_eq!(fs::read(&p).unwrap(), b"old");
+        assert!(!partial_path(&p).exists());
+    }
+
+    #[test]
+    fn sha256_known_value() {
+        assert_eq!(
+            sha256_bytes(b"abc"),
+            "ba7816bf8f01cfea414140de5dae2223b00361a396177a9cb410ff61f20015ad"
+        );
+    }
+}
