@@ -90,78 +90,102 @@ fn hex(bytes: &[u8]) -> String {
     bytes.iter().map(|b| format!("{b:02x}")).collect()
 }
 
-/// Progress of a long job: an indicatif bar when stderr is a terminal, otherwise a plain line
-/// every `interval` (default 10 s) so logs of batch jobs stay readable.
+/// How a long job shows its progress.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum)]
+pub enum ProgressMode {
+    /// A bar when stderr is a terminal, plain periodic lines otherwise.
+    Auto,
+    /// Always a bar.
+    Bar,
+    /// Always plain lines (one every 10 s, and a last one).
+    Lines,
+    /// Nothing.
+    None,
+}
+
+/// Progress of a long job: an indicatif bar on a terminal, otherwise a plain line every
+/// `interval` (10 s) so logs of batch jobs stay readable.
 pub struct Progress {
     label: String,
     unit: String,
     total: u64,
     done: u64,
+    initial: u64,
     start: Instant,
     last_line: Instant,
     interval: Duration,
+    mode: ProgressMode,
     bar: Option<indicatif::ProgressBar>,
 }
 
 impl Progress {
-    /// A reporter for `total` items of `unit` (e.g. "frames"), starting at `already_done`.
-    pub fn new(label: &str, unit: &str, total: u64, already_done: u64) -> Self {
+    /// A reporter for `total` items of `unit` (e.g. "images"), `already_done` of which were
+    /// finished by an earlier run (they count toward the total, not toward the rate).
+    pub fn new(label: &str, unit: &str, total: u64, already_done: u64, mode: ProgressMode) -> Self {
         use std::io::IsTerminal;
-        let bar = if io::stderr().is_terminal() {
+        let mode = match mode {
+            ProgressMode::Auto if io::stderr().is_terminal() => ProgressMode::Bar,
+            ProgressMode::Auto => ProgressMode::Lines,
+            m => m,
+        };
+        let bar = (mode == ProgressMode::Bar).then(|| {
             let bar = indicatif::ProgressBar::new(total);
             bar.set_style(
                 indicatif::ProgressStyle::with_template(&format!(
                     "{label} [{{elapsed_precise}}] {{wide_bar}} {{pos}}/{{len}} {unit} \
-                     ({{per_sec}}, ETA {{eta}}) {{msg}}"
+                     ({{per_sec}}, ETA {{eta}})"
                 ))
                 .expect("valid progress template"),
             );
             bar.set_position(already_done);
-            Some(bar)
-        } else {
-            None
-        };
+            bar.reset_eta();
+            bar
+        });
         let now = Instant::now();
         Progress {
             label: label.to_string(),
             unit: unit.to_string(),
             total,
             done: already_done,
+            initial: already_done,
             start: now,
             last_line: now,
             interval: Duration::from_secs(10),
+            mode,
             bar,
         }
     }
 
-    /// Set the interval between plain log lines (non-TTY mode).
+    /// Set the interval between plain lines.
     pub fn with_interval(mut self, interval: Duration) -> Self {
         self.interval = interval;
         self
     }
 
-    /// Print a message without breaking the bar.
+    /// Print a message without breaking the bar (suppressed only in `None` mode).
     pub fn println(&self, msg: &str) {
-        match &self.bar {
-            Some(bar) => bar.println(msg),
-            None => eprintln!("{msg}"),
+        match (&self.bar, self.mode) {
+            (Some(bar), _) => bar.println(msg),
+            (None, ProgressMode::None) => {}
+            (None, _) => eprintln!("{msg}"),
         }
     }
 
-    /// Add `n` finished items; `initial` items done before this run are excluded from the rate.
-    pub fn inc(&mut self, n: u64, initial: u64) {
+    /// Add `n` finished items.
+    pub fn inc(&mut self, n: u64) {
         self.done += n;
         if let Some(bar) = &self.bar {
             bar.inc(n);
-        } else if self.last_line.elapsed() >= self.interval {
+        } else if self.mode == ProgressMode::Lines && self.last_line.elapsed() >= self.interval {
             self.last_line = Instant::now();
-            eprintln!("{}", self.line(initial));
+            eprintln!("{}", self.line());
         }
     }
 
-    fn line(&self, initial: u64) -> String {
+    /// The plain progress line: `label: done/total unit (pct%), rate unit/s, ETA s`.
+    pub fn line(&self) -> String {
         let secs = self.start.elapsed().as_secs_f64().max(1e-9);
-        let rate = (self.done.saturating_sub(initial)) as f64 / secs;
+        let rate = self.done.saturating_sub(self.initial) as f64 / secs;
         let left = self.total.saturating_sub(self.done) as f64;
         let eta = if rate > 0.0 {
             format!("{:.0}s", left / rate)
@@ -179,12 +203,41 @@ impl Progress {
         )
     }
 
-    /// Finish the bar (or print a last line).
-    pub fn finish(&self, initial: u64) {
-        match &self.bar {
-            Some(bar) => bar.finish(),
-            None => eprintln!("{}", self.line(initial)),
+    /// Finish the bar, or print a last line.
+    pub fn finish(&self) {
+        match (&self.bar, self.mode) {
+            (Some(bar), _) => bar.finish(),
+            (None, ProgressMode::Lines) => eprintln!("{}", self.line()),
+            _ => {}
         }
+    }
+}
+
+/// Parse a `--device` value: `cpu`, `cuda`, `cuda:N` or `metal`.
+pub fn parse_device(name: &str) -> anyhow::Result<candle_core::Device> {
+    use candle_core::Device;
+    let lower = name.trim().to_ascii_lowercase();
+    let (kind, ordinal) = match lower.split_once(':') {
+        Some((k, i)) => (
+            k.to_string(),
+            i.parse::<usize>().map_err(|_| {
+                anyhow::anyhow!("--device {name:?}: the part after ':' must be a GPU number")
+            })?,
+        ),
+        None => (lower.clone(), 0),
+    };
+    match kind.as_str() {
+        "cpu" => Ok(Device::Cpu),
+        "cuda" | "gpu" => Device::new_cuda(ordinal).map_err(|e| {
+            anyhow::anyhow!(
+                "--device {name}: {e}. A CUDA device needs a build with `--features cuda` \
+                 and a visible GPU"
+            )
+        }),
+        "metal" => Device::new_metal(ordinal).map_err(|e| {
+            anyhow::anyhow!("--device {name}: {e}. Metal needs a macOS build with Metal support")
+        }),
+        _ => anyhow::bail!("--device {name:?}: expected cpu, cuda, cuda:N or metal"),
     }
 }
 
@@ -216,6 +269,23 @@ mod tests {
         assert!(err.is_err());
         assert_eq!(fs::read(&p).unwrap(), b"old");
         assert!(!partial_path(&p).exists());
+    }
+
+    #[test]
+    fn devices_parse() {
+        assert!(parse_device("cpu").unwrap().is_cpu());
+        assert!(parse_device("CPU").unwrap().is_cpu());
+        let e = parse_device("tpu").unwrap_err().to_string();
+        assert!(e.contains("expected cpu, cuda"), "{e}");
+        assert!(parse_device("cuda:x").is_err());
+    }
+
+    #[test]
+    fn progress_line_counts_only_this_runs_rate() {
+        let mut p = Progress::new("job", "images", 100, 40, ProgressMode::None);
+        p.inc(10);
+        let l = p.line();
+        assert!(l.starts_with("job: 50/100 images (50.0%)"), "{l}");
     }
 
     #[test]

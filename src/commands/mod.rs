@@ -2,6 +2,8 @@
 
 use clap::{Parser, Subcommand};
 
+pub mod extract_targets;
+
 /// Post-train video World-Action Models with Robust-WAM.
 #[derive(Debug, Parser)]
 #[command(name = "robust-wam", version, about, long_about = None)]
@@ -13,7 +15,7 @@ pub struct Cli {
 #[derive(Debug, Subcommand)]
 enum Command {
     /// Run the frozen DINOv3 teacher over a LeRobot dataset and write its CLS targets.
-    ExtractTargets,
+    ExtractTargets(extract_targets::ExtractTargetsArgs),
     /// Post-train a WAM with L_WAM + λ_align·L_align (not yet built).
     Finetune,
     /// Write a pruned inference checkpoint without teacher or alignment head (not yet built).
@@ -24,7 +26,7 @@ impl Cli {
     /// Run the parsed subcommand.
     pub fn run(self) -> anyhow::Result<()> {
         match self.command {
-            Command::ExtractTargets => anyhow::bail!("extract-targets: in progress"),
+            Command::ExtractTargets(args) => extract_targets::run(args).map(|_| ()),
             Command::Finetune => anyhow::bail!(
                 "`finetune` is not yet built: it lands with the Robust-WAM post-training issue"
             ),
