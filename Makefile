@@ -1,0 +1,36 @@
+# robust-wam developer entry points. `make test` is the test command CI runs.
+CARGO ?= cargo
+
+.PHONY: test lint build demo bench fmt deps
+
+## Install the system packages the build needs (Debian/Ubuntu; run as root).
+deps:
+	apt-get update -qq
+	DEBIAN_FRONTEND=noninteractive apt-get install -y -qq --no-install-recommends \
+		pkg-config clang libclang-dev \
+		libavcodec-dev libavformat-dev libavutil-dev libswscale-dev ffmpeg
+
+## Formatting, clippy with warnings as errors, then every test.
+test: lint
+	$(CARGO) test
+
+lint:
+	$(CARGO) fmt --all -- --check
+	$(CARGO) clippy --all-targets -- -D warnings
+
+fmt:
+	$(CARGO) fmt --all
+
+build:
+	$(CARGO) build --release
+
+## The main job on the embedded default: the committed MetaWorld dataset and the shipped tiny teacher.
+demo: build
+	./target/release/robust-wam extract-targets \
+		--dataset tests/fixtures/datasets/mw-v30-video \
+		--teacher tests/fixtures/dinov3/tiny_a \
+		--out runs/demo-targets
+
+## Benchmarks (release build): teacher throughput and memory vs PyTorch when present.
+bench:
+	$(CARGO) bench --bench teacher
