@@ -21,7 +21,16 @@ ffmpeg -v error -y -f lavfi -i "testsrc2=size=38x30:rate=25" -frames:v 6 \
   -c:v libx264 -preset veryfast -pix_fmt yuv420p -g 3 -bf 0 h264_38x30.mp4
 ffmpeg -v error -y -i h264_38x30.mp4 -fps_mode passthrough -f rawvideo -pix_fmt rgb24 h264_38x30.rgb
 
-for f in h264_64x32 h264_38x30; do
+# 10-bit 4:2:0 (no unscaled swscale converter: chroma is interpolated by the scaler, so the
+# interpolation matters). Expected frames use the bilinear filter that torchcodec
+# (`scale=W:H:sws_flags=bilinear`) and PyAV (`interpolation=BILINEAR`) use; the CLI's default
+# bicubic differs by up to ~70 levels here.
+ffmpeg -v error -y -f lavfi -i "testsrc2=size=64x32:rate=10" -frames:v 3 \
+  -c:v libx264 -preset veryfast -pix_fmt yuv420p10le -g 3 -bf 0 h264_10bit_64x32.mp4
+ffmpeg -v error -y -i h264_10bit_64x32.mp4 -fps_mode passthrough \
+  -vf "scale=64:32:sws_flags=bilinear,format=rgb24" -f rawvideo h264_10bit_64x32.rgb
+
+for f in h264_64x32 h264_38x30 h264_10bit_64x32; do
   echo "$f: $(ffprobe -v error -select_streams v:0 -show_entries frame=pts_time,key_frame,pict_type -of csv=p=0 $f.mp4 | tr '\n' ' ')"
 done
 ls -l "$out"

@@ -256,6 +256,21 @@ fn h264_odd_width_matches_ffmpeg_cli() -> Result<()> {
 }
 
 #[test]
+fn h264_10bit_matches_bilinear_swscale() -> Result<()> {
+    // 10-bit has no unscaled converter, so the scaler's chroma interpolation shows: the expected
+    // frames use torchcodec's / PyAV's bilinear filter (not the CLI's default bicubic).
+    let video = fixtures().join("video/h264_10bit_64x32.mp4");
+    assert_eq!(probe(&video)?.pix_fmt, "yuv420p10le");
+    let expect = cli_frames("h264_10bit_64x32", 64, 32)?;
+    assert_eq!(expect.len(), 3);
+    let got = decode_frames_at(&video, &[0.0, 0.1, 0.2], TOL)?;
+    for (i, (g, e)) in got.iter().zip(&expect).enumerate() {
+        assert!(g == e, "frame {i} differs from swscale bilinear rgb24");
+    }
+    Ok(())
+}
+
+#[test]
 fn concurrent_calls_agree() -> Result<()> {
     let video = fixtures()
         .join("datasets/mw-v30-video/videos/observation.images.corner/chunk-000/file-000.mp4");

@@ -15,7 +15,10 @@
 //! auto-inserted scale filter, PyAV's `to_rgb()` and torchcodec all land there). Other
 //! conversions — `SWS_ACCURATE_RND`, `SWS_FULL_CHR_H_INT`, or hand-written YUV maths — differ
 //! from lerobot's frames by up to 92 levels, so none is used. Any pixel format FFmpeg can decode
-//! (yuv444p, 10-bit, gray, ...) goes through the same swscale call to rgb24.
+//! (yuv444p, yuvj420p, 10-bit, ...) goes through the same swscale call to rgb24. For formats
+//! without an unscaled converter (e.g. yuv420p10le) the scaler interpolates chroma, and then the
+//! filter matters: bilinear, as torchcodec (swscale or `scale=…:sws_flags=bilinear`) and PyAV
+//! use; the `ffmpeg` CLI's default bicubic differs by up to ~70 levels there.
 //!
 //! # Frame selection
 //! For a set of timestamps the file is opened once, seeked once to the keyframe at or before the
