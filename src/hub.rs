@@ -93,9 +93,9 @@ pub enum HubError {
 fn download_hint(status: Option<u16>) -> &'static str {
     match status {
         Some(401) | Some(403) => {
-            "; this repo is gated or private: accept its licence on huggingface.co with your \
-             account, then set HF_TOKEN (or run `huggingface-cli login`), or pass a local model \
-             directory"
+            "; the repo is gated, private or does not exist: check the id, accept its licence \
+             on huggingface.co with your account, then set HF_TOKEN (or run `huggingface-cli \
+             login`), or pass a local model directory"
         }
         Some(404) => "; check the repo id and revision, or pass a local model directory",
         _ => {

@@ -53,7 +53,11 @@ fn offline_cache_resolves_branch_and_commit() {
         }
     );
     let p = files.get("model.safetensors").unwrap();
-    assert!(p.ends_with(format!("snapshots/{REV}/model.safetensors")), "{}", p.display());
+    assert!(
+        p.ends_with(format!("snapshots/{REV}/model.safetensors")),
+        "{}",
+        p.display()
+    );
     assert!(files.get("preprocessor_config.json").is_none());
     // a commit hash as the revision
     let files =
@@ -65,13 +69,8 @@ fn offline_cache_resolves_branch_and_commit() {
 fn offline_missing_file_is_named() {
     let home = fake_hf_home();
     let opts = offline(home.path().join("hub"));
-    let e = resolve_model_files_with(
-        "org/tiny",
-        &["config.json", "tokenizer.json"],
-        &[],
-        &opts,
-    )
-    .unwrap_err();
+    let e = resolve_model_files_with("org/tiny", &["config.json", "tokenizer.json"], &[], &opts)
+        .unwrap_err();
     assert!(matches!(&e, HubError::NotInCache { file, .. } if file == "tokenizer.json"));
     let s = e.to_string();
     assert!(s.contains("tokenizer.json of org/tiny"), "{s}");
@@ -99,7 +98,11 @@ fn local_dir_lists_every_missing_file() {
 #[test]
 fn local_dir_wins_and_optional_files_are_found() {
     let dir = tempfile::tempdir().unwrap();
-    for f in ["config.json", "model.safetensors", "preprocessor_config.json"] {
+    for f in [
+        "config.json",
+        "model.safetensors",
+        "preprocessor_config.json",
+    ] {
         std::fs::write(dir.path().join(f), "x").unwrap();
     }
     let files = resolve_model_files_with(

@@ -36,8 +36,14 @@ fn missing_tensor_is_named() {
     w.remove("layer.1.attention.v_proj.bias").unwrap();
     let dir = write_dir(&w);
     let e = load_err(dir.path());
-    assert!(e.contains("missing tensor: layer.1.attention.v_proj.bias"), "{e}");
-    assert!(e.contains(&dir.path().join("model.safetensors").display().to_string()), "{e}");
+    assert!(
+        e.contains("missing tensor: layer.1.attention.v_proj.bias"),
+        "{e}"
+    );
+    assert!(
+        e.contains(&dir.path().join("model.safetensors").display().to_string()),
+        "{e}"
+    );
 }
 
 #[test]
@@ -50,7 +56,10 @@ fn unexpected_tensor_is_named() {
     );
     let dir = write_dir(&w);
     let e = load_err(dir.path());
-    assert!(e.contains("unexpected tensor: layer.0.attention.k_proj.bias"), "{e}");
+    assert!(
+        e.contains("unexpected tensor: layer.0.attention.k_proj.bias"),
+        "{e}"
+    );
 }
 
 #[test]
@@ -134,13 +143,21 @@ fn duplicate_prefixed_and_plain_key_is_unexpected() {
     w.insert("model.layer.0.norm1.weight".into(), t);
     let dir = write_dir(&w);
     let e = load_err(dir.path());
-    assert!(e.contains("unexpected tensor: model.layer.0.norm1.weight") || e.contains("unexpected tensor: layer.0.norm1.weight"), "{e}");
+    assert!(
+        e.contains("unexpected tensor: model.layer.0.norm1.weight")
+            || e.contains("unexpected tensor: layer.0.norm1.weight"),
+        "{e}"
+    );
 }
 
 #[test]
 fn missing_config_json_says_what_a_dir_needs() {
     let dir = tempfile::tempdir().unwrap();
-    std::fs::copy(tiny_a().join("model.safetensors"), dir.path().join("model.safetensors")).unwrap();
+    std::fs::copy(
+        tiny_a().join("model.safetensors"),
+        dir.path().join("model.safetensors"),
+    )
+    .unwrap();
     let e = load_err(dir.path());
     assert!(e.contains("lacks config.json"), "{e}");
     assert!(e.contains("config.json + model.safetensors"), "{e}");
@@ -163,7 +180,11 @@ fn bad_config_values_are_named() {
         cfg.replace("\"gelu\"", "\"mish\""),
     )
     .unwrap();
-    std::fs::copy(tiny_a().join("model.safetensors"), dir.path().join("model.safetensors")).unwrap();
+    std::fs::copy(
+        tiny_a().join("model.safetensors"),
+        dir.path().join("model.safetensors"),
+    )
+    .unwrap();
     let e = load_err(dir.path());
     assert!(e.contains("hidden_act \"mish\" is not supported"), "{e}");
     assert!(e.contains("config.json"), "{e}");
@@ -175,7 +196,11 @@ fn unsupported_resample_in_preprocessor_config() {
     for f in ["config.json", "model.safetensors"] {
         std::fs::copy(tiny_a().join(f), dir.path().join(f)).unwrap();
     }
-    std::fs::write(dir.path().join("preprocessor_config.json"), r#"{"resample": 3}"#).unwrap();
+    std::fs::write(
+        dir.path().join("preprocessor_config.json"),
+        r#"{"resample": 3}"#,
+    )
+    .unwrap();
     let e = load_err(dir.path());
     assert!(e.contains("resample 3 (bicubic) is not supported"), "{e}");
     assert!(e.contains("preprocessor_config.json"), "{e}");
