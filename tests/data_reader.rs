@@ -189,7 +189,6 @@ fn reference_frames_v30_image_exact() -> Result {
 }
 
 #[test]
-#[ignore = "needs video decoder"]
 fn reference_frames_v30_video_exact() -> Result {
     let d = check_reference_frames("mw-v30-video")?;
     assert_eq!(d, 0, "max abs diff {d}");
@@ -197,7 +196,6 @@ fn reference_frames_v30_video_exact() -> Result {
 }
 
 #[test]
-#[ignore = "needs video decoder"]
 fn reference_frames_v21_video_exact() -> Result {
     let d = check_reference_frames("mw-v21-video")?;
     assert_eq!(d, 0, "max abs diff {d}");
