@@ -626,3 +626,101 @@ fn dataset_is_send_and_sync() {
     check::<LeRobotDataset>();
     check::<DataError>();
 }
+
+/// The pixel of synthetic frame (episode, frame): every frame distinct.
+fn synthetic_pixel(e: usize, f: usize) -> image::Rgb<u8> {
+    image::Rgb([e as u8 * 20, f as u8, 255 - f as u8])
+}
+
+/// Rewrites the v3.0 image dataset's data file as ONE row group holding the episodes in
+/// `order`, with synthetic 4×4 PNG frames in `observation.images.corner`; episode 8's cells hold
+/// a path (relative to the root) instead of bytes.
+fn write_packed_image_file(root: &Path, order: &[usize]) -> Result {
+    use parquet::data_type::{ByteArray, ByteArrayType, Int64Type};
+    use parquet::file::properties::WriterProperties;
+    use parquet::file::writer::SerializedFileWriter;
+    use std::sync::Arc;
+
+    let schema = parquet::schema::parser::parse_message_type(
+        "message schema {
+            OPTIONAL group observation.images.corner {
+                OPTIONAL BYTE_ARRAY bytes;
+                OPTIONAL BYTE_ARRAY path (STRING);
+            }
+            OPTIONAL INT64 episode_index;
+        }",
+    )?;
+    let (mut bytes, mut bytes_def, mut paths, mut paths_def, mut eps) =
+        (vec![], vec![], vec![], vec![], vec![]);
+    std::fs::create_dir_all(root.join("images"))?;
+    for &e in order {
+        for f in 0..LENGTHS[e] {
+            let img = image::RgbImage::from_pixel(4, 4, synthetic_pixel(e, f));
+            let mut png = std::io::Cursor::new(Vec::new());
+            img.write_to(&mut png, image::ImageFormat::Png)?;
+            if e == 8 {
+                let rel = format!("images/e{e}_f{f}.png");
+                std::fs::write(root.join(&rel), png.into_inner())?;
+                bytes_def.push(1);
+                paths.push(ByteArray::from(rel.as_bytes().to_vec()));
+                paths_def.push(2);
+            } else {
+                bytes.push(ByteArray::from(png.into_inner()));
+                bytes_def.push(2);
+                paths_def.push(1);
+            }
+            eps.push(e as i64);
+        }
+    }
+    let props = WriterProperties::builder()
+        .set_data_page_row_count_limit(16) // many pages, so skipping pages matters
+        .set_write_batch_size(16)
+        .build();
+    let file = std::fs::File::create(root.join("data/chunk-000/file-000.parquet"))?;
+    let mut w = SerializedFileWriter::new(file, Arc::new(schema), Arc::new(props))?;
+    let mut rg = w.next_row_group()?;
+    let mut col = rg.next_column()?.unwrap();
+    col.typed::<ByteArrayType>()
+        .write_batch(&bytes, Some(&bytes_def), None)?;
+    col.close()?;
+    let mut col = rg.next_column()?.unwrap();
+    col.typed::<ByteArrayType>()
+        .write_batch(&paths, Some(&paths_def), None)?;
+    col.close()?;
+    let mut col = rg.next_column()?.unwrap();
+    col.typed::<Int64Type>()
+        .write_batch(&eps, Some(&vec![1; eps.len()]), None)?;
+    col.close()?;
+    rg.close()?;
+    w.close()?;
+    Ok(())
+}
+
+/// A packed v3.0 file with all episodes in one row group (as lerobot's v2.1 → v3.0 conversion
+/// writes them) reads the right frames, whether the episodes are in dataset order (located by
+/// `dataset_from_index`) or shuffled (found by scanning `episode_index`), and path-only cells
+/// are read from the dataset root.
+#[test]
+fn packed_single_row_group_in_order_and_shuffled() -> Result {
+    for order in [(0..9).collect::<Vec<_>>(), vec![8, 2, 0, 5, 1, 7, 3, 6, 4]] {
+        let (_tmp, root) = broken_copy("mw-v30-image")?;
+        write_packed_image_file(&root, &order)?;
+        let ds = LeRobotDataset::open(&root)?;
+        for (e, &len) in LENGTHS.iter().enumerate() {
+            let frames: Vec<usize> = (0..len).collect();
+            let imgs = ds.frames(e, CAMERAS[0], &frames)?;
+            for (f, img) in imgs.iter().enumerate() {
+                assert_eq!(img.dimensions(), (4, 4));
+                assert_eq!(
+                    *img.get_pixel(3, 3),
+                    synthetic_pixel(e, f),
+                    "order {order:?} e{e} f{f}"
+                );
+            }
+            let last = ds.frames(e, CAMERAS[0], &[len - 1, 0])?;
+            assert_eq!(*last[0].get_pixel(0, 0), synthetic_pixel(e, len - 1));
+            assert_eq!(*last[1].get_pixel(0, 0), synthetic_pixel(e, 0));
+        }
+    }
+    Ok(())
+}

@@ -8,10 +8,12 @@
 //! lerobot's tolerance of 1e-4 s.
 
 use std::collections::HashMap;
+use std::ops::Range;
 use std::path::{Path, PathBuf};
 use std::sync::{Arc, Mutex};
 
 use image::RgbImage;
+use parquet::data_type::{ByteArrayType, FloatType, Int64Type};
 use parquet::record::Field;
 use sha2::{Digest, Sha256};
 
@@ -33,6 +35,8 @@ pub struct LeRobotDataset {
     layout: Layout,
     episodes: Vec<Episode>,
     tasks: Vec<String>,
+    /// v3.0: per data file, the dataset-wide index of its first row.
+    file_first_index: HashMap<PathBuf, usize>,
     /// Per-episode `timestamp` column, cached after the first video read.
     timestamps: Mutex<HashMap<usize, Arc<Vec<f64>>>>,
 }
@@ -72,12 +76,20 @@ impl LeRobotDataset {
                 "the dataset lists no episodes",
             ));
         }
+        let mut file_first_index: HashMap<PathBuf, usize> = HashMap::new();
+        for e in &episodes {
+            let first = file_first_index
+                .entry(e.data_file.clone())
+                .or_insert(e.from_index);
+            *first = (*first).min(e.from_index);
+        }
         Ok(LeRobotDataset {
             root: root.to_path_buf(),
             info,
             layout,
             episodes,
             tasks,
+            file_first_index,
             timestamps: Mutex::new(HashMap::new()),
         })
     }
@@ -243,8 +255,22 @@ impl LeRobotDataset {
         if let Some(ts) = self.timestamps.lock().unwrap().get(&ep.index) {
             return Ok(ts.clone());
         }
-        let ts: Vec<f64> = if self.feature("timestamp").is_some() {
-            let path = self.root.join(&ep.data_file);
+        let path = self.root.join(&ep.data_file);
+        let fast = if self.feature("timestamp").is_some() {
+            let table = Table::open(&path, Some(ep.index))?;
+            match self.episode_range(ep, &table)? {
+                Some(range) => table
+                    .leaf_range::<FloatType>(&["timestamp"], range, Some(ep.index))?
+                    .filter(|l| l.values.len() == ep.length)
+                    .map(|l| l.values.iter().map(|&t| t as f64).collect::<Vec<f64>>()),
+                None => None,
+            }
+        } else {
+            None
+        };
+        let ts: Vec<f64> = if let Some(ts) = fast {
+            ts
+        } else if self.feature("timestamp").is_some() {
             self.episode_rows(ep, &["timestamp"])?
                 .iter()
                 .enumerate()
@@ -348,6 +374,42 @@ impl LeRobotDataset {
         Ok(frames)
     }
 
+    /// The episode's rows in its data file as a range, when it can be located without a scan
+    /// and checked: v2.1 files are the episode; in v3.0 packed files the episode occupies the
+    /// rows `dataset_from_index - (first dataset_from_index of the file)` onwards, as lerobot
+    /// assumes — confirmed here by the `episode_index` column over the range. `None` means
+    /// "scan the file for the episode's rows" (the general, slower path).
+    fn episode_range(
+        &self,
+        ep: &Episode,
+        table: &Table,
+    ) -> Result<Option<Range<usize>>, DataError> {
+        let range = match self.layout {
+            Layout::V21 => 0..ep.length,
+            Layout::V30 => {
+                let Some(&first) = self.file_first_index.get(&ep.data_file) else {
+                    return Ok(None);
+                };
+                let start = ep.from_index - first;
+                start..start + ep.length
+            }
+        };
+        if range.end > table.num_rows()
+            || (self.layout == Layout::V21 && range.end != table.num_rows())
+        {
+            return Ok(None);
+        }
+        match table.leaf_range::<Int64Type>(&["episode_index"], range.clone(), Some(ep.index))? {
+            Some(leaf)
+                if leaf.values.len() == range.len()
+                    && leaf.values.iter().all(|&v| v == ep.index as i64) =>
+            {
+                Ok(Some(range))
+            }
+            _ => Ok(None),
+        }
+    }
+
     fn image_frames(
         &self,
         ep: &Episode,
@@ -355,7 +417,26 @@ impl LeRobotDataset {
         frame_indices: &[usize],
     ) -> Result<Vec<RgbImage>, DataError> {
         let path = self.root.join(&ep.data_file);
-        let rows = self.episode_rows(ep, &[camera])?;
+        let table = Table::open(&path, Some(ep.index))?;
+        let cells = match self.image_cells_fast(ep, camera, &table)? {
+            Some(cells) => cells,
+            None => self
+                .episode_rows(ep, &[camera])?
+                .into_iter()
+                .enumerate()
+                .map(|(frame, row)| cell_of_field(&row[0]).ok_or(frame))
+                .collect::<Result<Vec<_>, usize>>()
+                .map_err(|frame| {
+                    DataError::invalid(
+                        &path,
+                        format!(
+                            "episode {} frame {frame} camera {camera:?}: image cell is not a \
+                             struct<bytes, path>",
+                            ep.index
+                        ),
+                    )
+                })?,
+        };
         let mut decoded: HashMap<usize, RgbImage> = HashMap::new();
         let mut out = Vec::with_capacity(frame_indices.len());
         for &f in frame_indices {
@@ -363,51 +444,80 @@ impl LeRobotDataset {
                 out.push(img.clone());
                 continue;
             }
-            let img = self.decode_image_cell(&path, ep.index, f, camera, &rows[f][0])?;
+            let img = self.decode_image(&path, ep.index, f, camera, &cells[f])?;
             decoded.insert(f, img.clone());
             out.push(img);
         }
         Ok(out)
     }
 
-    /// Decodes one `struct<bytes, path>` image cell (bytes, or a file path relative to the root
-    /// when the bytes are null).
-    fn decode_image_cell(
+    /// The image cells of an episode read leaf by leaf over its row range (pages of other
+    /// episodes are skipped undecompressed); `None` when the fast path does not apply.
+    fn image_cells_fast(
+        &self,
+        ep: &Episode,
+        camera: &str,
+        table: &Table,
+    ) -> Result<Option<Vec<ImageCell>>, DataError> {
+        let Some(range) = self.episode_range(ep, table)? else {
+            return Ok(None);
+        };
+        let Some(bytes) =
+            table.leaf_range::<ByteArrayType>(&[camera, "bytes"], range.clone(), Some(ep.index))?
+        else {
+            return Ok(None);
+        };
+        let bytes = bytes.into_options();
+        let paths = if bytes.iter().any(Option::is_none) {
+            match table.leaf_range::<ByteArrayType>(&[camera, "path"], range, Some(ep.index))? {
+                Some(p) => p.into_options(),
+                None => vec![None; bytes.len()],
+            }
+        } else {
+            vec![None; bytes.len()]
+        };
+        Ok(Some(
+            bytes
+                .into_iter()
+                .zip(paths)
+                .map(|(b, p)| match (b, p) {
+                    (Some(b), _) => ImageCell::Bytes(b.data().to_vec()),
+                    (None, Some(p)) => ImageCell::Path(String::from_utf8_lossy(p.data()).into()),
+                    (None, None) => ImageCell::Empty,
+                })
+                .collect(),
+        ))
+    }
+
+    /// Decodes one image cell (PNG/JPEG bytes, or a file path relative to the root when the
+    /// bytes are null).
+    fn decode_image(
         &self,
         path: &Path,
         episode: usize,
         frame: usize,
         camera: &str,
-        cell: &Field,
+        cell: &ImageCell,
     ) -> Result<RgbImage, DataError> {
-        let bad = |what: &str| {
-            DataError::invalid(
-                path,
-                format!("episode {episode} frame {frame} camera {camera:?}: {what}"),
-            )
-        };
-        let Field::Group(g) = cell else {
-            return Err(bad("image cell is not a struct<bytes, path>"));
-        };
-        let mut bytes = None;
-        let mut file = None;
-        for (name, v) in g.get_column_iter() {
-            match (name.as_str(), v) {
-                ("bytes", Field::Bytes(b)) => bytes = Some(b.data().to_vec()),
-                ("path", Field::Str(s)) => file = Some(s.clone()),
-                _ => {}
+        let read;
+        let (bytes, src): (&[u8], PathBuf) = match cell {
+            ImageCell::Bytes(b) => (b, path.to_path_buf()),
+            ImageCell::Path(f) => {
+                let p = self.root.join(f);
+                read = std::fs::read(&p).map_err(|e| DataError::io(&p, e))?;
+                (&read, p)
             }
-        }
-        let (bytes, src) = match (bytes, file) {
-            (Some(b), _) => (b, path.to_path_buf()),
-            (None, Some(f)) => {
-                let p = self.root.join(&f);
-                let b = std::fs::read(&p).map_err(|e| DataError::io(&p, e))?;
-                (b, p)
+            ImageCell::Empty => {
+                return Err(DataError::invalid(
+                    path,
+                    format!(
+                        "episode {episode} frame {frame} camera {camera:?}: image cell has \
+                         neither bytes nor a path"
+                    ),
+                ))
             }
-            (None, None) => return Err(bad("image cell has neither bytes nor a path")),
         };
-        image::load_from_memory(&bytes)
+        image::load_from_memory(bytes)
             .map(|i| i.to_rgb8())
             .map_err(|source| DataError::CorruptImage {
                 path: src,
@@ -475,6 +585,30 @@ impl LeRobotDataset {
         }
         Ok(h.finalize().iter().map(|b| format!("{b:02x}")).collect())
     }
+}
+
+/// One image cell of a `struct<bytes, path>` column.
+#[derive(Clone)]
+enum ImageCell {
+    Bytes(Vec<u8>),
+    Path(String),
+    Empty,
+}
+
+/// The image cell of a record-API field; `None` when it is not a struct.
+fn cell_of_field(f: &Field) -> Option<ImageCell> {
+    let Field::Group(g) = f else {
+        return None;
+    };
+    let mut cell = ImageCell::Empty;
+    for (name, v) in g.get_column_iter() {
+        match (name.as_str(), v) {
+            ("bytes", Field::Bytes(b)) => return Some(ImageCell::Bytes(b.data().to_vec())),
+            ("path", Field::Str(s)) => cell = ImageCell::Path(s.clone()),
+            _ => {}
+        }
+    }
+    Some(cell)
 }
 
 /// Files under `root/dir` (recursively) as (path relative to root with '/' separators, path),

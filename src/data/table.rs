@@ -3,8 +3,11 @@
 //! statistics that lerobot's writers always produce).
 
 use std::fs::File;
+use std::ops::Range;
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
+
+use parquet::data_type::DataType;
 
 use parquet::file::reader::{FileReader, SerializedFileReader};
 use parquet::file::statistics::Statistics;
@@ -73,6 +76,89 @@ impl Table {
             .with_fields(picked)
             .build()
             .map_err(|e| DataError::parquet(&self.path, None, e))
+    }
+
+    /// Number of rows in the file.
+    pub(crate) fn num_rows(&self) -> usize {
+        self.reader.metadata().file_metadata().num_rows().max(0) as usize
+    }
+
+    /// The values of one non-repeated leaf column (`path`, e.g. `["timestamp"]` or
+    /// `["observation.images.top", "bytes"]`) for the file rows `rows`, with their definition
+    /// levels and the leaf's maximum definition level (a row holds a value iff its level equals
+    /// it; the values vector holds only those). Pages before the range are skipped without
+    /// being decompressed, so an episode's cells cost the same in a packed file as in its own
+    /// file. `Ok(None)` when there is no such leaf or it is repeated or of another type.
+    pub(crate) fn leaf_range<T: DataType>(
+        &self,
+        path: &[&str],
+        rows: Range<usize>,
+        episode: Option<usize>,
+    ) -> Result<Option<Leaf<T::T>>, DataError> {
+        let md = self.reader.metadata();
+        let descr = md.file_metadata().schema_descr();
+        let Some(leaf) = (0..descr.num_columns()).find(|&i| {
+            let c = descr.column(i);
+            let parts = c.path().parts();
+            parts.len() == path.len() && parts.iter().zip(path).all(|(a, b)| a == b)
+        }) else {
+            return Ok(None);
+        };
+        let col = descr.column(leaf);
+        if col.max_rep_level() > 0 || col.physical_type() != T::get_physical_type() {
+            return Ok(None);
+        }
+        let err = |e| DataError::parquet(&self.path, episode, e);
+        let mut out = Leaf {
+            def_levels: Vec::with_capacity(rows.len()),
+            values: Vec::with_capacity(rows.len()),
+            max_def: col.max_def_level(),
+        };
+        let mut group_start = 0usize;
+        for g in 0..md.num_row_groups() {
+            let n = md.row_group(g).num_rows().max(0) as usize;
+            let group = group_start..group_start + n;
+            group_start += n;
+            let (lo, hi) = (rows.start.max(group.start), rows.end.min(group.end));
+            if lo >= hi {
+                continue;
+            }
+            let reader = self.reader.get_row_group(g).map_err(err)?;
+            let Some(mut col) = T::get_column_reader(reader.get_column_reader(leaf).map_err(err)?)
+            else {
+                return Ok(None);
+            };
+            let skip = lo - group.start;
+            if col.skip_records(skip).map_err(err)? != skip {
+                return Err(err(parquet::errors::ParquetError::EOF(format!(
+                    "row group {g} ends before row {lo}"
+                ))));
+            }
+            let mut left = hi - lo;
+            while left > 0 {
+                let (records, _, _) = col
+                    .read_records(left, Some(&mut out.def_levels), None, &mut out.values)
+                    .map_err(err)?;
+                if records == 0 {
+                    return Err(err(parquet::errors::ParquetError::EOF(format!(
+                        "row group {g} ends before row {hi}"
+                    ))));
+                }
+                left -= records;
+            }
+        }
+        if out.def_levels.len() != rows.len() {
+            return Err(DataError::invalid(
+                &self.path,
+                format!(
+                    "rows {}..{} requested but the file has {} rows",
+                    rows.start,
+                    rows.end,
+                    self.num_rows()
+                ),
+            ));
+        }
+        Ok(Some(out))
     }
 
     /// All rows of the columns `names`, file order; each row's fields in `names` order.
@@ -155,6 +241,33 @@ impl Table {
             }
         }
         Ok(out)
+    }
+}
+
+/// One leaf column over a row range (see [`Table::leaf_range`]).
+pub(crate) struct Leaf<V> {
+    /// Definition level per row.
+    pub def_levels: Vec<i16>,
+    /// Values of the rows whose level is `max_def`, in row order.
+    pub values: Vec<V>,
+    /// The leaf's maximum definition level.
+    pub max_def: i16,
+}
+
+impl<V: Clone> Leaf<V> {
+    /// One `Option` per row.
+    pub(crate) fn into_options(self) -> Vec<Option<V>> {
+        let mut values = self.values.into_iter();
+        self.def_levels
+            .iter()
+            .map(|&d| {
+                if d == self.max_def {
+                    values.next()
+                } else {
+                    None
+                }
+            })
+            .collect()
     }
 }
 
