@@ -717,6 +717,8 @@ fn packed_single_row_group_in_order_and_shuffled() -> Result {
                     "order {order:?} e{e} f{f}"
                 );
             }
+            // Numeric columns take the same two paths.
+            assert_eq!(ds.column_f32(e, "episode_index")?, (vec![e as f32; len], 1));
             let last = ds.frames(e, CAMERAS[0], &[len - 1, 0])?;
             assert_eq!(*last[0].get_pixel(0, 0), synthetic_pixel(e, len - 1));
             assert_eq!(*last[1].get_pixel(0, 0), synthetic_pixel(e, 0));

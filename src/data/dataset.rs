@@ -19,7 +19,7 @@ use sha2::{Digest, Sha256};
 
 use super::error::DataError;
 use super::meta::{self, Episode, Feature, Info, Layout};
-use super::table::{field_f64, push_numbers, Table};
+use super::table::{field_f64, push_numbers, Leaf, Table};
 use super::video;
 
 /// lerobot's default `tolerance_s` between a requested and a decoded frame's timestamp.
@@ -543,6 +543,10 @@ impl LeRobotDataset {
         let ep = self.episode(episode)?;
         let dim = feature.dim();
         let path = self.root.join(&ep.data_file);
+        let table = Table::open(&path, Some(ep.index))?;
+        if let Some(values) = self.numeric_fast(ep, key, dim, &table)? {
+            return Ok((values, dim));
+        }
         let rows = self.episode_rows(ep, &[key])?;
         let mut values = Vec::with_capacity(rows.len() * dim);
         for (i, r) in rows.iter().enumerate() {
@@ -559,6 +563,78 @@ impl LeRobotDataset {
             }
         }
         Ok((values, dim))
+    }
+
+    /// `column_f32` over the episode's row range, leaf by leaf; `None` when the fast path does
+    /// not apply or the values are not exactly `dim` non-null numbers per row (the record-reader
+    /// path then reads them or reports the problem).
+    fn numeric_fast(
+        &self,
+        ep: &Episode,
+        key: &str,
+        dim: usize,
+        table: &Table,
+    ) -> Result<Option<Vec<f32>>, DataError> {
+        use parquet::basic::Type as P;
+        use parquet::data_type::{BoolType, DoubleType, Int32Type};
+        let Some((leaf, physical, repeated)) = table.numeric_leaf(key) else {
+            return Ok(None);
+        };
+        let Some(range) = self.episode_range(ep, table)? else {
+            return Ok(None);
+        };
+        let parts: Vec<&str> = leaf.iter().map(String::as_str).collect();
+        let id = Some(ep.index);
+        fn finish<V: Clone>(
+            leaf: Option<Leaf<V>>,
+            repeated: bool,
+            dim: usize,
+            conv: impl Fn(&V) -> f32,
+        ) -> Option<Vec<f32>> {
+            let leaf = leaf?;
+            if repeated {
+                let counts = leaf.list_counts()?;
+                if counts.iter().any(|&c| c != dim) {
+                    return None;
+                }
+            } else if dim != 1 || leaf.values.len() != leaf.def_levels.len() {
+                return None;
+            }
+            Some(leaf.values.iter().map(conv).collect())
+        }
+        Ok(match physical {
+            P::FLOAT => finish(
+                table.leaf_range::<FloatType>(&parts, range, id)?,
+                repeated,
+                dim,
+                |&v| v,
+            ),
+            P::DOUBLE => finish(
+                table.leaf_range::<DoubleType>(&parts, range, id)?,
+                repeated,
+                dim,
+                |&v| v as f32,
+            ),
+            P::INT32 => finish(
+                table.leaf_range::<Int32Type>(&parts, range, id)?,
+                repeated,
+                dim,
+                |&v| v as f32,
+            ),
+            P::INT64 => finish(
+                table.leaf_range::<Int64Type>(&parts, range, id)?,
+                repeated,
+                dim,
+                |&v| v as f32,
+            ),
+            P::BOOLEAN => finish(
+                table.leaf_range::<BoolType>(&parts, range, id)?,
+                repeated,
+                dim,
+                |&v| v as u8 as f32,
+            ),
+            _ => None,
+        })
     }
 
     /// Stable fingerprint (hex SHA-256) of the dataset: the contents of every file under

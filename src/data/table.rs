@@ -34,6 +34,35 @@ impl Table {
         })
     }
 
+    /// The path and physical type of the single leaf under top-level column `name` with at
+    /// most one list level (`["x"]` or `["x", "list", "element"]`), if there is exactly one.
+    pub(crate) fn numeric_leaf(
+        &self,
+        name: &str,
+    ) -> Option<(Vec<String>, parquet::basic::Type, bool)> {
+        let descr = self.reader.metadata().file_metadata().schema_descr();
+        let mut found = None;
+        for i in 0..descr.num_columns() {
+            let c = descr.column(i);
+            if c.path().parts()[0] == name {
+                use parquet::basic::ConvertedType as C;
+                let unsigned = matches!(
+                    c.converted_type(),
+                    C::UINT_8 | C::UINT_16 | C::UINT_32 | C::UINT_64
+                );
+                if found.is_some() || unsigned {
+                    return None;
+                }
+                found = Some((
+                    c.path().parts().to_vec(),
+                    c.physical_type(),
+                    c.max_rep_level() == 1,
+                ));
+            }
+        }
+        found
+    }
+
     /// Top-level column names, schema order.
     pub(crate) fn column_names(&self) -> Vec<String> {
         self.root_fields()
@@ -83,10 +112,11 @@ impl Table {
         self.reader.metadata().file_metadata().num_rows().max(0) as usize
     }
 
-    /// The values of one non-repeated leaf column (`path`, e.g. `["timestamp"]` or
-    /// `["observation.images.top", "bytes"]`) for the file rows `rows`, with their definition
-    /// levels and the leaf's maximum definition level (a row holds a value iff its level equals
-    /// it; the values vector holds only those). Pages before the range are skipped without
+    /// The values of one leaf column (`path`, e.g. `["timestamp"]`,
+    /// `["observation.images.top", "bytes"]` or `["action", "list", "element"]`) for the file
+    /// rows `rows`, with their definition levels (and repetition levels for a list leaf) and the
+    /// leaf's maximum definition level: a level entry holds a value iff its definition level
+    /// equals it; the values vector holds only those. Pages before the range are skipped without
     /// being decompressed, so an episode's cells cost the same in a packed file as in its own
     /// file. `Ok(None)` when there is no such leaf or it is repeated or of another type.
     pub(crate) fn leaf_range<T: DataType>(
@@ -105,12 +135,14 @@ impl Table {
             return Ok(None);
         };
         let col = descr.column(leaf);
-        if col.max_rep_level() > 0 || col.physical_type() != T::get_physical_type() {
+        if col.max_rep_level() > 1 || col.physical_type() != T::get_physical_type() {
             return Ok(None);
         }
+        let repeated = col.max_rep_level() == 1;
         let err = |e| DataError::parquet(&self.path, episode, e);
         let mut out = Leaf {
             def_levels: Vec::with_capacity(rows.len()),
+            rep_levels: Vec::new(),
             values: Vec::with_capacity(rows.len()),
             max_def: col.max_def_level(),
         };
@@ -137,7 +169,12 @@ impl Table {
             let mut left = hi - lo;
             while left > 0 {
                 let (records, _, _) = col
-                    .read_records(left, Some(&mut out.def_levels), None, &mut out.values)
+                    .read_records(
+                        left,
+                        Some(&mut out.def_levels),
+                        repeated.then_some(&mut out.rep_levels),
+                        &mut out.values,
+                    )
                     .map_err(err)?;
                 if records == 0 {
                     return Err(err(parquet::errors::ParquetError::EOF(format!(
@@ -147,7 +184,12 @@ impl Table {
                 left -= records;
             }
         }
-        if out.def_levels.len() != rows.len() {
+        let got = if repeated {
+            out.rep_levels.iter().filter(|&&r| r == 0).count()
+        } else {
+            out.def_levels.len()
+        };
+        if got != rows.len() {
             return Err(DataError::invalid(
                 &self.path,
                 format!(
@@ -246,8 +288,10 @@ impl Table {
 
 /// One leaf column over a row range (see [`Table::leaf_range`]).
 pub(crate) struct Leaf<V> {
-    /// Definition level per row.
+    /// Definition level per row (per list slot for a list leaf).
     pub def_levels: Vec<i16>,
+    /// Repetition levels (list leaves only; 0 starts a row).
+    pub rep_levels: Vec<i16>,
     /// Values of the rows whose level is `max_def`, in row order.
     pub values: Vec<V>,
     /// The leaf's maximum definition level.
@@ -255,6 +299,24 @@ pub(crate) struct Leaf<V> {
 }
 
 impl<V: Clone> Leaf<V> {
+    /// For a list leaf of non-null elements: the values, and each row's element count.
+    /// `None` when an element is null (the caller falls back to the record reader).
+    pub(crate) fn list_counts(&self) -> Option<Vec<usize>> {
+        let mut counts: Vec<usize> = Vec::new();
+        for (&d, &r) in self.def_levels.iter().zip(&self.rep_levels) {
+            if r == 0 {
+                counts.push(0);
+            }
+            let last = counts.last_mut()?;
+            if d == self.max_def {
+                *last += 1;
+            } else if d == self.max_def - 1 {
+                return None; // null element
+            }
+        }
+        Some(counts)
+    }
+
     /// One `Option` per row.
     pub(crate) fn into_options(self) -> Vec<Option<V>> {
         let mut values = self.values.into_iter();
