@@ -399,15 +399,21 @@ impl LeRobotDataset {
         {
             return Ok(None);
         }
-        match table.leaf_range::<Int64Type>(&["episode_index"], range.clone(), Some(ep.index))? {
-            Some(leaf)
-                if leaf.values.len() == range.len()
-                    && leaf.values.iter().all(|&v| v == ep.index as i64) =>
-            {
-                Ok(Some(range))
-            }
-            _ => Ok(None),
-        }
+        // Check the range and one row on each side (the episode must not extend past it).
+        let lo = range.start.saturating_sub(1);
+        let hi = (range.end + 1).min(table.num_rows());
+        let Some(leaf) =
+            table.leaf_range::<Int64Type>(&["episode_index"], lo..hi, Some(ep.index))?
+        else {
+            return Ok(None);
+        };
+        let want = ep.index as i64;
+        let ok = leaf.values.len() == hi - lo
+            && leaf.values.iter().enumerate().all(|(i, &v)| {
+                let inside = (range.start..range.end).contains(&(lo + i));
+                (v == want) == inside
+            });
+        Ok(ok.then_some(range))
     }
 
     fn image_frames(
