@@ -60,7 +60,8 @@ fn compare_with_transformers(name: &str) -> anyhow::Result<f32> {
         vec!["observation.images.corner", "observation.images.gripper"]
     );
     let fixture = repo().join("tests/fixtures/targets");
-    let expected = candle_core::safetensors::load(fixture.join(format!("{name}.safetensors")), &Device::Cpu)?;
+    let expected =
+        candle_core::safetensors::load(fixture.join(format!("{name}.safetensors")), &Device::Cpu)?;
     let sidecar: serde_json::Value =
         serde_json::from_str(&fs::read_to_string(fixture.join(format!("{name}.json")))?)?;
     let mut max_err = 0f32;
@@ -131,7 +132,10 @@ fn rerun_resumes_and_redoes_damaged_episodes() -> anyhow::Result<()> {
     let third = run(third)?;
     assert_eq!((third.episodes_done, third.episodes_skipped), (1, 8));
     let after = Targets::open(&out, false)?.episode(3, &Device::Cpu)?;
-    let diff = (before.targets - after.targets)?.abs()?.max_all()?.to_scalar::<f32>()?;
+    let diff = (before.targets - after.targets)?
+        .abs()?
+        .max_all()?
+        .to_scalar::<f32>()?;
     assert_eq!(diff, 0.0);
     Ok(())
 }
@@ -148,7 +152,10 @@ fn refuses_output_made_with_other_settings() -> anyhow::Result<()> {
     let mut other_stride = args(&dataset("mw-v30-image"), &out);
     other_stride.frame_stride = 4;
     let err = format!("{:#}", run(other_stride).unwrap_err());
-    assert!(err.contains("frame stride: existing 8, requested 4"), "{err}");
+    assert!(
+        err.contains("frame stride: existing 8, requested 4"),
+        "{err}"
+    );
     assert!(err.contains("Use a new --out directory"), "{err}");
 
     let mut other_cameras = args(&dataset("mw-v30-image"), &out);
@@ -165,7 +172,10 @@ fn refuses_output_made_with_other_settings() -> anyhow::Result<()> {
 
     let mut other_teacher = args(&dataset("mw-v30-image"), &out);
     other_teacher.frame_stride = 8;
-    other_teacher.teacher = repo().join("tests/fixtures/dinov3/tiny_b").display().to_string();
+    other_teacher.teacher = repo()
+        .join("tests/fixtures/dinov3/tiny_b")
+        .display()
+        .to_string();
     let err = format!("{:#}", run(other_teacher).unwrap_err());
     assert!(err.contains("teacher weights (sha256)"), "{err}");
 
@@ -179,7 +189,10 @@ fn refuses_foreign_output_directory_and_keeps_its_files() -> anyhow::Result<()> 
     let out = tmp.path().join("mine");
     fs::create_dir_all(&out)?;
     fs::write(out.join("results.csv"), "precious")?;
-    let err = format!("{:#}", run(args(&dataset("mw-v30-image"), &out)).unwrap_err());
+    let err = format!(
+        "{:#}",
+        run(args(&dataset("mw-v30-image"), &out)).unwrap_err()
+    );
     assert!(err.contains("not a targets directory"), "{err}");
     assert_eq!(fs::read_to_string(out.join("results.csv"))?, "precious");
     assert_eq!(fs::read_dir(&out)?.count(), 1);
@@ -201,13 +214,22 @@ fn unknown_camera_lists_the_available_ones() {
 fn missing_or_non_lerobot_dataset_is_named() {
     let tmp = tempfile::tempdir().unwrap();
     let missing = tmp.path().join("nope");
-    let err = format!("{:#}", run(args(&missing, &tmp.path().join("t"))).unwrap_err());
+    let err = format!(
+        "{:#}",
+        run(args(&missing, &tmp.path().join("t"))).unwrap_err()
+    );
     assert!(err.contains("nope"), "{err}");
     let plain = tmp.path().join("plain");
     fs::create_dir_all(&plain).unwrap();
-    let err = format!("{:#}", run(args(&plain, &tmp.path().join("t"))).unwrap_err());
+    let err = format!(
+        "{:#}",
+        run(args(&plain, &tmp.path().join("t"))).unwrap_err()
+    );
     assert!(err.contains("info.json"), "{err}");
-    assert!(!tmp.path().join("t").exists(), "no output for a failed start");
+    assert!(
+        !tmp.path().join("t").exists(),
+        "no output for a failed start"
+    );
 }
 
 fn copy_dir(src: &Path, dst: &Path) {
@@ -248,7 +270,10 @@ fn bad_teacher_weights_are_named() -> anyhow::Result<()> {
     let tmp = tempfile::tempdir()?;
     let t = tmp.path().join("teacher");
     fs::create_dir_all(&t)?;
-    fs::copy(repo().join("tests/fixtures/dinov3/tiny_a/config.json"), t.join("config.json"))?;
+    fs::copy(
+        repo().join("tests/fixtures/dinov3/tiny_a/config.json"),
+        t.join("config.json"),
+    )?;
     let mut w = candle_core::safetensors::load(
         repo().join("tests/fixtures/dinov3/tiny_a/model.safetensors"),
         &Device::Cpu,
@@ -296,8 +321,10 @@ fn kill_9_mid_run_then_resume_equals_uninterrupted_run() -> anyhow::Result<()> {
     }
     let _ = child.kill(); // SIGKILL
     child.wait()?;
-    // Every file under a final name is complete and consistent.
+    // Every file under a final name is complete and consistent (the manifest may lag behind
+    // the last rename by one episode; the next run adopts such a file after checking it).
     let partial = Targets::open(&out, true)?;
+    assert!(!partial.manifest().complete);
     for r in &partial.manifest().episodes {
         partial.episode(r.episode, &Device::Cpu)?;
     }
@@ -305,10 +332,11 @@ fn kill_9_mid_run_then_resume_equals_uninterrupted_run() -> anyhow::Result<()> {
         let p = e?.path();
         let name = p.file_name().unwrap().to_string_lossy().into_owned();
         if !name.ends_with(".partial") {
-            let ep: usize = name["episode_".len()..name.len() - ".safetensors".len()].parse()?;
-            partial.episode(ep, &Device::Cpu).map_err(|e| {
-                anyhow::anyhow!("{name} is under a final name but not in the manifest or bad: {e}")
-            })?;
+            let t = candle_core::safetensors::load(&p, &Device::Cpu)
+                .map_err(|e| anyhow::anyhow!("{name} is under a final name but unreadable: {e}"))?;
+            let (n, c, d) = t["targets"].dims3()?;
+            assert_eq!((c, d), (2, 64), "{name}");
+            assert_eq!(t["frame_index"].dims1()?, n, "{name}");
         }
     }
     let status = cli(&out).status()?;
@@ -321,7 +349,10 @@ fn kill_9_mid_run_then_resume_equals_uninterrupted_run() -> anyhow::Result<()> {
     for r in &a.manifest().episodes {
         let x = a.episode(r.episode, &Device::Cpu)?.targets;
         let y = b.episode(r.episode, &Device::Cpu)?.targets;
-        assert_eq!(x.flatten_all()?.to_vec1::<f32>()?, y.flatten_all()?.to_vec1::<f32>()?);
+        assert_eq!(
+            x.flatten_all()?.to_vec1::<f32>()?,
+            y.flatten_all()?.to_vec1::<f32>()?
+        );
     }
     Ok(())
 }
@@ -334,7 +365,10 @@ fn help_lists_every_subcommand_and_flag() {
     for sub in ["extract-targets", "finetune", "export"] {
         assert!(text.contains(sub), "{text}");
     }
-    let out = Command::new(bin).args(["extract-targets", "--help"]).output().unwrap();
+    let out = Command::new(bin)
+        .args(["extract-targets", "--help"])
+        .output()
+        .unwrap();
     let text = String::from_utf8_lossy(&out.stdout);
     for flag in [
         "--dataset",

@@ -170,13 +170,20 @@ pub fn run(args: ExtractTargetsArgs) -> Result<ExtractSummary> {
     let mut skipped_images = 0u64;
     let mut notes = Vec::new();
     for ep in dataset.episodes() {
-        if writer.finished().contains_key(&ep.index) {
-            match writer.verify_finished(ep.index) {
+        if let Some(rec) = writer.finished().get(&ep.index) {
+            let check = if rec.length != ep.length {
+                Err(format!(
+                    "made for {} frames, the dataset episode has {}",
+                    rec.length, ep.length
+                ))
+            } else {
+                writer.verify_finished(ep.index)
+            };
+            match check {
                 Ok(()) => {
                     skipped += 1;
-                    skipped_images +=
-                        (stored_frame_indices(ep.length, args.frame_stride).len() * cameras.len())
-                            as u64;
+                    skipped_images += (stored_frame_indices(ep.length, args.frame_stride).len()
+                        * cameras.len()) as u64;
                     continue;
                 }
                 Err(reason) => {

@@ -350,13 +350,73 @@ impl TargetsWriter {
                 fs::remove_file(&path).map_err(io_err(&path))?;
             }
         }
-        let w = TargetsWriter {
+        let mut w = TargetsWriter {
             dir: dir.to_path_buf(),
             provenance,
             records,
         };
+        w.adopt_orphans()?;
         w.write_manifest(false)?;
         Ok(w)
+    }
+
+    /// A run killed between renaming an episode file into place and rewriting the manifest
+    /// leaves a complete file the manifest does not list: keep it if it checks out (it is
+    /// extracted again otherwise).
+    fn adopt_orphans(&mut self) -> Result<()> {
+        let episodes_dir = self.dir.join(EPISODES_DIR);
+        for entry in fs::read_dir(&episodes_dir).map_err(io_err(&episodes_dir))? {
+            let path = entry.map_err(io_err(&episodes_dir))?.path();
+            let Some(episode) = path
+                .file_name()
+                .and_then(|n| n.to_str())
+                .and_then(|n| n.strip_prefix("episode_"))
+                .and_then(|n| n.strip_suffix(".safetensors"))
+                .and_then(|n| n.parse::<usize>().ok())
+            else {
+                continue;
+            };
+            if self.records.contains_key(&episode) {
+                continue;
+            }
+            let Ok(bytes) = fs::read(&path) else { continue };
+            let Ok((_, meta)) = safetensors::SafeTensors::read_metadata(&bytes) else {
+                continue;
+            };
+            let length = meta
+                .metadata()
+                .as_ref()
+                .and_then(|m| m.get("episode_length"))
+                .and_then(|l| l.parse::<usize>().ok());
+            let (Some(length), Some(info)) = (length, meta.info("frame_index")) else {
+                continue;
+            };
+            let frames = info.shape.first().copied().unwrap_or(0);
+            let p = &self.provenance;
+            if frames == stored_frame_indices(length, p.frame_stride).len()
+                && check_episode_file(
+                    &path,
+                    episode,
+                    frames,
+                    p.cameras.len(),
+                    p.teacher.hidden_size,
+                    p.storage_dtype,
+                    &p.teacher.weights_sha256,
+                )
+                .is_ok()
+            {
+                self.records.insert(
+                    episode,
+                    EpisodeRecord {
+                        episode,
+                        file: episode_file_name(episode),
+                        length,
+                        stored_frames: frames,
+                    },
+                );
+            }
+        }
+        Ok(())
     }
 
     /// The targets directory.
@@ -713,6 +773,33 @@ mod tests {
             .expect("must refuse");
         assert!(matches!(err, TargetsError::NotATargetsDir(_)));
         assert_eq!(fs::read_to_string(foreign.join("notes.txt"))?, "mine");
+        Ok(())
+    }
+
+    #[test]
+    fn complete_file_missing_from_manifest_is_adopted() -> anyhow::Result<()> {
+        let dir = tempfile::tempdir()?;
+        let out = dir.path().join("targets");
+        let mut w = TargetsWriter::open(&out, prov())?;
+        let t = Tensor::ones((3, 2, 4), DType::F32, &Device::Cpu)?;
+        w.write_episode(0, 5, &[0, 2, 4], &t)?;
+        w.write_episode(1, 6, &[0, 2, 4], &t)?;
+        drop(w);
+        // As if killed between the rename of episode 1 and the manifest rewrite.
+        let m_path = out.join(MANIFEST_FILE);
+        let mut m: serde_json::Value = serde_json::from_str(&fs::read_to_string(&m_path)?)?;
+        m["episodes"].as_array_mut().unwrap().pop();
+        fs::write(&m_path, serde_json::to_string(&m)?)?;
+        // And a file of the wrong length for its episode is not adopted.
+        let mut other = TargetsWriter::open(&dir.path().join("other"), prov())?;
+        other.write_episode(2, 9, &[0, 2, 4], &t)?;
+        fs::copy(
+            dir.path().join("other").join(episode_file_name(2)),
+            out.join(episode_file_name(2)),
+        )?;
+        let w = TargetsWriter::open(&out, prov())?;
+        assert_eq!(w.finished().keys().copied().collect::<Vec<_>>(), vec![0, 1]);
+        assert_eq!(w.finished()[&1].length, 6);
         Ok(())
     }
 
