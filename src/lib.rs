@@ -6,12 +6,16 @@
 //! - [`teacher`]: the frozen DINOv3 ViT teacher and its exact preprocessing.
 //! - [`data`]: the LeRobot dataset reader (v2.1 / v3.0 metadata, parquet, images, video).
 //! - [`targets`]: the on-disk format of extracted teacher targets (shards + manifest).
+//! - [`nn`]: small differentiable building blocks (norms, RoPE, attention, embeddings).
+//! - [`wam`]: the WorldActionModel abstraction, flow matching, and one folder per family (FastWAM).
 //! - [`commands`]: one module per `robust-wam` subcommand.
 //! - [`util`]: small shared helpers (atomic writes, hashing, progress).
 
 pub mod commands;
 pub mod data;
 pub mod hub;
+pub mod nn;
 pub mod targets;
 pub mod teacher;
 pub mod util;
+pub mod wam;

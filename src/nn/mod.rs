@@ -1,0 +1,23 @@
+//! Small differentiable building blocks shared by every model family.
+//!
+//! Everything here is written in explicit tensor math (no fused candle kernels such as
+//! `candle_nn::ops::rms_norm` or `rotary_emb::rope`, which have no backward pass), so a model
+//! built from these blocks receives a gradient on every trainable tensor.
+//!
+//! - [`Linear`]: a dense layer that flattens leading dims into one GEMM.
+//! - [`norm`]: RMSNorm and LayerNorm.
+//! - [`rope`]: rotary position factors from explicit positions, interleaved-pair application.
+//! - [`attention`]: scaled dot-product attention with the mask passed as a value.
+//! - [`embed`]: the sinusoidal timestep embedding.
+
+pub mod attention;
+pub mod embed;
+pub mod linear;
+pub mod norm;
+pub mod rope;
+
+pub use attention::{mask_to_additive, merge_heads, scaled_dot_product_attention, split_heads};
+pub use embed::sinusoidal_embedding;
+pub use linear::Linear;
+pub use norm::{layer_norm, rms_norm};
+pub use rope::RopeFactors;

@@ -1,0 +1,184 @@
+//! World-Action Models (WAMs): the abstraction the Robust-WAM stage talks to, flow matching, and
+//! one folder per family ([`fastwam`] first).
+//!
+//! The abstraction gives the method what it needs and no more:
+//! - the action-stream width `d` ([`WorldActionModel::action_width`]) and horizon `L`
+//!   ([`WorldActionModel::action_horizon`]);
+//! - a training forward that accepts [`ExtraActionTokens`] placed in the action stream at chosen
+//!   action-step positions, and hands back their last-block hidden states next to the per-stream
+//!   losses ([`TrainOutput`]);
+//! - action sampling.
+//!
+//! It assumes no mask and no RoPE layout: a family maps an action-step position to its own
+//! positional scheme (FastWAM: 1-D RoPE at that index; GE-Act: index + 1 behind the state token;
+//! LingBot-VA: a fractional frame id), and places the extra tokens in its own attention pattern
+//! with the rows/columns of the action stream.
+
+pub mod fastwam;
+pub mod flow_matching;
+
+use candle_core::{Tensor, Var};
+use rand::rngs::StdRng;
+
+/// Errors of the WAM families (config, checkpoints, inputs).
+#[derive(Debug, thiserror::Error)]
+pub enum WamError {
+    /// A tensor operation failed.
+    #[error(transparent)]
+    Candle(#[from] candle_core::Error),
+    /// A file could not be read or written.
+    #[error("{path}: {source}")]
+    Io {
+        /// The file.
+        path: String,
+        /// The cause.
+        source: std::io::Error,
+    },
+    /// A config value is invalid.
+    #[error("invalid config: {0}")]
+    Config(String),
+    /// An input tensor or argument does not fit the model.
+    #[error("invalid input: {0}")]
+    Input(String),
+    /// A checkpoint does not match the model (missing, unexpected or mis-shaped tensors).
+    #[error("checkpoint {path} does not match the model:\n{details}")]
+    CheckpointMismatch {
+        /// The checkpoint file.
+        path: String,
+        /// One line per missing / unexpected / mis-shaped tensor.
+        details: String,
+    },
+    /// A checkpoint could not be parsed.
+    #[error("checkpoint {path}: {msg}")]
+    Checkpoint {
+        /// The checkpoint file.
+        path: String,
+        /// What went wrong.
+        msg: String,
+    },
+}
+
+/// Result with [`WamError`].
+pub type Result<T> = std::result::Result<T, WamError>;
+
+/// Extra tokens placed in the action stream (e.g. Robust-WAM's query tokens). They are prepended
+/// to the action tokens after the family's action encoder, take the action stream's rows and
+/// columns in every attention mask, its time modulation and weights, and come back as
+/// [`TrainOutput::extra_hidden`].
+#[derive(Debug, Clone)]
+pub struct ExtraActionTokens {
+    /// `[B or 1, K, d]` token values (a `Var` for learnable queries).
+    pub tokens: Tensor,
+    /// The action-step position of each token (0-indexed action step, may be fractional);
+    /// `None` = no positional encoding (identity rotation). Length K.
+    pub positions: Vec<Option<f64>>,
+}
+
+impl ExtraActionTokens {
+    /// Check that `tokens [B or 1, K, d]` has one position per token and width `d`.
+    pub fn validate(&self, width: usize, batch: usize) -> Result<()> {
+        let (b, k, d) = self.tokens.dims3().map_err(|_| {
+            WamError::Input(format!(
+                "extra action tokens must be [B or 1, K, d], got {:?}",
+                self.tokens.dims()
+            ))
+        })?;
+        if d != width {
+            return Err(WamError::Input(format!(
+                "extra action tokens have width {d}, the action stream has width {width}"
+            )));
+        }
+        if b != 1 && b != batch {
+            return Err(WamError::Input(format!(
+                "extra action tokens have batch {b}; use 1 (shared) or the batch size {batch}"
+            )));
+        }
+        if self.positions.len() != k {
+            return Err(WamError::Input(format!(
+                "{k} extra action tokens but {} positions",
+                self.positions.len()
+            )));
+        }
+        Ok(())
+    }
+
+    /// Number of tokens K.
+    pub fn len(&self) -> usize {
+        self.positions.len()
+    }
+
+    /// True when K = 0.
+    pub fn is_empty(&self) -> bool {
+        self.positions.is_empty()
+    }
+}
+
+/// One stream's loss (already multiplied by its λ).
+#[derive(Debug, Clone)]
+pub struct StreamLoss {
+    /// `"video"`, `"action"`, …
+    pub name: &'static str,
+    /// Scalar `[]`.
+    pub value: Tensor,
+}
+
+/// What a training forward returns.
+#[derive(Debug, Clone)]
+pub struct TrainOutput {
+    /// Scalar `[]`: the sum of the stream losses (what the family backpropagates without extras).
+    pub loss: Tensor,
+    /// The per-stream losses, λ-weighted.
+    pub streams: Vec<StreamLoss>,
+    /// `[B, K, d]`: last-block outputs at the extra tokens (raw residual stream), if any were given.
+    pub extra_hidden: Option<Tensor>,
+    /// `[B, L, a]` predicted action velocity.
+    pub pred_action: Tensor,
+}
+
+impl TrainOutput {
+    /// The named stream loss, if present.
+    pub fn stream(&self, name: &str) -> Option<&Tensor> {
+        self.streams
+            .iter()
+            .find(|s| s.name == name)
+            .map(|s| &s.value)
+    }
+}
+
+/// A WAM family, as the Robust-WAM stage and the trainer see it.
+pub trait WorldActionModel {
+    /// A training batch (family-specific inputs: latents, actions, context, pad flags, …).
+    type Batch;
+    /// The random draws of one training step (noise, flow times), explicit for reproducibility.
+    type Draws;
+    /// What action sampling conditions on (current observation, context, proprio).
+    type Observation;
+
+    /// Family name, e.g. `"fastwam"`.
+    fn family(&self) -> &'static str;
+    /// Action-stream width `d` (extra tokens must have this width).
+    fn action_width(&self) -> usize;
+    /// Action horizon `L` (number of action tokens).
+    fn action_horizon(&self) -> usize;
+    /// Action dimension `a`.
+    fn action_dim(&self) -> usize;
+    /// Draw a step's noise and flow times from a seeded RNG.
+    fn draw(&self, batch: &Self::Batch, rng: &mut StdRng) -> Result<Self::Draws>;
+    /// Training forward with optional extra action-stream tokens.
+    fn training_forward(
+        &self,
+        batch: &Self::Batch,
+        draws: &Self::Draws,
+        extra: Option<&ExtraActionTokens>,
+    ) -> Result<TrainOutput>;
+    /// Sample an action chunk `[B, L, a]` from `noise [B, L, a]` with `steps` solver steps.
+    fn sample_actions(
+        &self,
+        obs: &Self::Observation,
+        noise: &Tensor,
+        steps: usize,
+        extra: Option<&ExtraActionTokens>,
+    ) -> Result<Tensor>;
+    /// Every trainable tensor with its checkpoint key.
+    fn trainable_vars(&self) -> Vec<(String, Var)>;
+}
