@@ -135,6 +135,12 @@ impl FixtureCase {
         )
     }
 
+    /// [`Self::model`], panicking with the error (for tests).
+    pub fn load_model_checked(&self) -> FastWam {
+        self.model()
+            .unwrap_or_else(|e| panic!("fixture {}: {e}", self.name))
+    }
+
     /// The `training_loss` batch and draws from `input.*`.
     pub fn training_inputs(&self) -> Result<(FastWamBatch, FlowDraws)> {
         let batch = FastWamBatch {

@@ -143,7 +143,11 @@ impl VideoDit {
         context: &Tensor,
     ) -> Result<VideoStream> {
         let (b, c, f, hh, ww) = latents.dims5()?;
-        if !hh.is_multiple_of(2) || !ww.is_multiple_of(2) || c != self.cfg.in_dim || timestep.len() != b {
+        if !hh.is_multiple_of(2)
+            || !ww.is_multiple_of(2)
+            || c != self.cfg.in_dim
+            || timestep.len() != b
+        {
             candle_core::bail!(
                 "video latents [{b}, {c}, {f}, {hh}, {ww}] need {} channels and even H, W, and {b} timesteps (got {})",
                 self.cfg.in_dim,

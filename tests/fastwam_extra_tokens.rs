@@ -1,0 +1,227 @@
+//! The extra-action-token path of the WAM abstraction, checked against the reference's
+//! Robust-WAM objective fixtures (`robust_training_loss`, `robust_ablation_no_temporal_pe`):
+//! the fixture's `robust_wam.queries` go through `ExtraActionTokens` (a `Var`), the alignment head
+//! and cosine loss are computed here in the test (they belong to the Robust-WAM stage), and we
+//! compare `intermediate.query_out`, the stream losses, `pred_action`, the total loss, the gradient
+//! w.r.t. the queries and every base-parameter gradient.
+
+use std::path::Path;
+
+use candle_core::{DType, Tensor, Var, D};
+use robust_wam::wam::fastwam::fixture::{compare, Comparison, FixtureCase};
+use robust_wam::wam::{ExtraActionTokens, WorldActionModel};
+
+const TOL: f64 = 1e-4;
+
+fn run(case: &str, temporal_pe: bool) -> Vec<Comparison> {
+    let dir = Path::new(concat!(
+        env!("CARGO_MANIFEST_DIR"),
+        "/tests/fixtures/fastwam"
+    ));
+    let fx = FixtureCase::load(dir, case).unwrap();
+    let model = fx.load_model_checked();
+    let rw = &fx.json["robust_wam"];
+    let positions: Vec<Option<f64>> = if temporal_pe {
+        rw["query_rope_positions"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .map(|p| Some(p.as_f64().unwrap()))
+            .collect()
+    } else {
+        vec![None; rw["K"].as_u64().unwrap() as usize]
+    };
+    let queries = Var::from_tensor(fx.get("robust_wam.queries").unwrap()).unwrap();
+    let gw = Var::from_tensor(fx.get("robust_wam.align_head.weight").unwrap()).unwrap();
+    let gb = Var::from_tensor(fx.get("robust_wam.align_head.bias").unwrap()).unwrap();
+    let extra = ExtraActionTokens {
+        tokens: queries.as_tensor().unsqueeze(0).unwrap(), // [1, K, Da]
+        positions,
+    };
+    let (batch, draws) = fx.training_inputs().unwrap();
+    let out = model
+        .training_forward(&batch, &draws, Some(&extra))
+        .unwrap();
+    let h = out.extra_hidden.clone().unwrap(); // [B, K, Da]
+                                               // alignment head + cosine loss (test-side stand-in for the Robust-WAM stage)
+    let pred = h
+        .broadcast_matmul(&gw.as_tensor().t().unwrap())
+        .unwrap()
+        .broadcast_add(gb.as_tensor())
+        .unwrap(); // [B, K, d_z]
+    let z = fx.get("input.targets").unwrap();
+    let eps = 1e-8f64;
+    let dot = (&pred * z).unwrap().sum(D::Minus1).unwrap();
+    let np = pred
+        .sqr()
+        .unwrap()
+        .sum(D::Minus1)
+        .unwrap()
+        .sqrt()
+        .unwrap()
+        .maximum(eps)
+        .unwrap();
+    let nz = z
+        .sqr()
+        .unwrap()
+        .sum(D::Minus1)
+        .unwrap()
+        .sqrt()
+        .unwrap()
+        .maximum(eps)
+        .unwrap();
+    let cos = (dot / (np * nz).unwrap()).unwrap(); // [B, K]
+    let loss_align = (cos.ones_like().unwrap() - &cos)
+        .unwrap()
+        .mean_all()
+        .unwrap();
+    let lambda = rw["lambda_align"].as_f64().unwrap();
+    let total = (&out.loss + (&loss_align * lambda).unwrap()).unwrap();
+    let grads = total.backward().unwrap();
+
+    let mut res = vec![
+        compare(
+            "intermediate.query_out",
+            &h,
+            fx.get("intermediate.query_out").unwrap(),
+            TOL,
+        )
+        .unwrap(),
+        compare(
+            "output.loss_video",
+            out.stream("video").unwrap(),
+            fx.get("output.loss_video").unwrap(),
+            TOL,
+        )
+        .unwrap(),
+        compare(
+            "output.loss_action",
+            out.stream("action").unwrap(),
+            fx.get("output.loss_action").unwrap(),
+            TOL,
+        )
+        .unwrap(),
+        compare(
+            "output.pred_action",
+            &out.pred_action,
+            fx.get("output.pred_action").unwrap(),
+            TOL,
+        )
+        .unwrap(),
+        compare(
+            "output.cos_per_query",
+            &cos,
+            fx.get("output.cos_per_query").unwrap(),
+            TOL,
+        )
+        .unwrap(),
+        compare(
+            "output.loss_total",
+            &total,
+            fx.get("output.loss_total").unwrap(),
+            TOL,
+        )
+        .unwrap(),
+    ];
+    let gq = grads
+        .get(queries.as_tensor())
+        .expect("gradient reaches the queries");
+    res.push(
+        compare(
+            "grad.robust_wam.queries",
+            gq,
+            fx.get("grad.robust_wam.queries").unwrap(),
+            TOL,
+        )
+        .unwrap(),
+    );
+    for (k, var) in model.trainable_vars() {
+        let g = grads
+            .get(var.as_tensor())
+            .unwrap_or_else(|| panic!("no gradient for {k}"));
+        res.push(
+            compare(
+                &format!("grad.{k}"),
+                g,
+                fx.get(&format!("grad.{k}")).unwrap(),
+                TOL,
+            )
+            .unwrap(),
+        );
+    }
+    res
+}
+
+fn assert_all(case: &str, res: &[Comparison]) {
+    let bad: Vec<String> = res
+        .iter()
+        .filter(|c| !c.pass)
+        .map(|c| format!("{} abs {:.3e} rel {:.3e}", c.name, c.max_abs, c.max_rel))
+        .collect();
+    let worst = res.iter().map(|c| c.max_abs).fold(0f64, f64::max);
+    eprintln!("{case}: {} tensors, worst abs {worst:.3e}", res.len());
+    assert!(bad.is_empty(), "{case}:\n{}", bad.join("\n"));
+    assert_eq!(
+        res.iter().filter(|c| c.name.starts_with("grad.")).count(),
+        140
+    );
+}
+
+#[test]
+fn queries_with_temporal_rope_match_robust_fixture() {
+    let res = run("robust_training_loss", true);
+    assert_all("robust_training_loss", &res);
+}
+
+#[test]
+fn queries_without_positions_match_ablation_fixture() {
+    let res = run("robust_ablation_no_temporal_pe", false);
+    assert_all("robust_ablation_no_temporal_pe", &res);
+}
+
+#[test]
+fn extra_tokens_leave_video_unchanged_and_change_actions() {
+    let dir = Path::new(concat!(
+        env!("CARGO_MANIFEST_DIR"),
+        "/tests/fixtures/fastwam"
+    ));
+    let fx = FixtureCase::load(dir, "robust_training_loss").unwrap();
+    let model = fx.load_model_checked();
+    let (batch, draws) = fx.training_inputs().unwrap();
+    let base = model.training_forward(&batch, &draws, None).unwrap();
+    let extra = ExtraActionTokens {
+        tokens: fx.get("robust_wam.queries").unwrap().unsqueeze(0).unwrap(),
+        positions: vec![Some(1.0); 8],
+    };
+    let with = model
+        .training_forward(&batch, &draws, Some(&extra))
+        .unwrap();
+    let dv = (base.stream("video").unwrap() - with.stream("video").unwrap())
+        .unwrap()
+        .abs()
+        .unwrap()
+        .to_dtype(DType::F32)
+        .unwrap()
+        .to_scalar::<f32>()
+        .unwrap();
+    assert_eq!(dv, 0.0, "video never attends to the action stream");
+    let da = (&base.pred_action - &with.pred_action)
+        .unwrap()
+        .abs()
+        .unwrap()
+        .max_all()
+        .unwrap()
+        .to_scalar::<f32>()
+        .unwrap();
+    assert!(da > 1e-3, "queries influence the actions");
+    // bad shapes are clear errors
+    let bad = ExtraActionTokens {
+        tokens: Tensor::zeros((1, 2, 5), DType::F32, &candle_core::Device::Cpu).unwrap(),
+        positions: vec![None; 2],
+    };
+    let err = model
+        .training_forward(&batch, &draws, Some(&bad))
+        .unwrap_err()
+        .to_string();
+    assert!(err.contains("width 5"), "{err}");
+}
