@@ -1,0 +1,190 @@
+//! FastWAM checkpoints: the reference `.pt` payload (f32 and bf16), safetensors, strict key
+//! checks, save → load round trip, and the real LIBERO config's key/shape list (no allocation).
+
+use std::collections::HashMap;
+use std::path::{Path, PathBuf};
+
+use candle_core::{DType, Device, Tensor};
+use robust_wam::wam::fastwam::checkpoint::{read_checkpoint, save_safetensors};
+use robust_wam::wam::fastwam::config::FastWamConfig;
+use robust_wam::wam::fastwam::FastWam;
+
+fn fx(name: &str) -> PathBuf {
+    Path::new(concat!(
+        env!("CARGO_MANIFEST_DIR"),
+        "/tests/fixtures/fastwam"
+    ))
+    .join(name)
+}
+
+fn tiny() -> FastWamConfig {
+    FastWamConfig::from_yaml_file(
+        &Path::new(env!("CARGO_MANIFEST_DIR")).join("configs/fastwam_tiny.yaml"),
+    )
+    .unwrap()
+}
+
+fn max_diff(a: &Tensor, b: &Tensor) -> f32 {
+    (a.to_dtype(DType::F32).unwrap() - b.to_dtype(DType::F32).unwrap())
+        .unwrap()
+        .abs()
+        .unwrap()
+        .flatten_all()
+        .unwrap()
+        .max(0)
+        .unwrap()
+        .to_scalar::<f32>()
+        .unwrap()
+}
+
+#[test]
+fn pt_payload_f32_equals_fixture_weights() {
+    let reference = read_checkpoint(&fx("fastwam_weights.safetensors"))
+        .unwrap()
+        .tensors;
+    let ck = read_checkpoint(&fx("checkpoint_tiny.pt")).unwrap();
+    assert_eq!(ck.step, Some(1234));
+    assert_eq!(ck.torch_dtype.as_deref(), Some("torch.float32"));
+    assert_eq!(ck.tensors.len(), 139);
+    for (k, t) in &reference {
+        let got = ck
+            .tensors
+            .get(k)
+            .unwrap_or_else(|| panic!("{k} missing from .pt"));
+        assert_eq!(got.dims(), t.dims(), "{k}");
+        assert_eq!(max_diff(got, t), 0.0, "{k}");
+    }
+    FastWam::load(&tiny(), &fx("checkpoint_tiny.pt"), &Device::Cpu, DType::F32).unwrap();
+}
+
+#[test]
+fn pt_payload_bf16_equals_rounded_weights() {
+    let reference = read_checkpoint(&fx("fastwam_weights.safetensors"))
+        .unwrap()
+        .tensors;
+    let ck = read_checkpoint(&fx("checkpoint_tiny_bf16.pt")).unwrap();
+    assert_eq!(ck.torch_dtype.as_deref(), Some("torch.bfloat16"));
+    for (k, t) in &reference {
+        let got = &ck.tensors[k];
+        assert_eq!(got.dtype(), DType::BF16, "{k}");
+        assert_eq!(max_diff(got, &t.to_dtype(DType::BF16).unwrap()), 0.0, "{k}");
+    }
+    // loads into an f32 model (weights upcast from bf16)
+    FastWam::load(
+        &tiny(),
+        &fx("checkpoint_tiny_bf16.pt"),
+        &Device::Cpu,
+        DType::F32,
+    )
+    .unwrap();
+}
+
+#[test]
+fn strict_loading_names_every_problem() {
+    let mut t: HashMap<String, Tensor> = read_checkpoint(&fx("fastwam_weights.safetensors"))
+        .unwrap()
+        .tensors;
+    t.remove("mot.mixtures.video.blocks.1.ffn.0.bias");
+    t.insert(
+        "mot.mixtures.video.extra.weight".into(),
+        Tensor::zeros(3, DType::F32, &Device::Cpu).unwrap(),
+    );
+    t.insert(
+        "mot.mixtures.action.head.bias".into(),
+        Tensor::zeros(9, DType::F32, &Device::Cpu).unwrap(),
+    );
+    let err =
+        match FastWam::from_tensors(&tiny(), t, "broken.safetensors", &Device::Cpu, DType::F32) {
+            Ok(_) => panic!("strict load accepted a broken checkpoint"),
+            Err(e) => e.to_string(),
+        };
+    assert!(err.contains("broken.safetensors"), "{err}");
+    assert!(
+        err.contains("missing: mot.mixtures.video.blocks.1.ffn.0.bias"),
+        "{err}"
+    );
+    assert!(
+        err.contains("unexpected: mot.mixtures.video.extra.weight"),
+        "{err}"
+    );
+    assert!(
+        err.contains("mis-shaped: mot.mixtures.action.head.bias is [9]"),
+        "{err}"
+    );
+}
+
+#[test]
+fn save_round_trips_with_reference_keys() {
+    let model =
+        FastWam::load(&tiny(), &fx("checkpoint_tiny.pt"), &Device::Cpu, DType::F32).unwrap();
+    let dir = tempfile::tempdir().unwrap();
+    let p = dir.path().join("fastwam.safetensors");
+    save_safetensors(&model.state_dict(), &p).unwrap();
+    let reference = read_checkpoint(&fx("fastwam_weights.safetensors"))
+        .unwrap()
+        .tensors;
+    let back = read_checkpoint(&p).unwrap().tensors;
+    let mut a: Vec<&String> = reference.keys().collect();
+    let mut b: Vec<&String> = back.keys().collect();
+    a.sort();
+    b.sort();
+    assert_eq!(a, b, "saved keys are the reference's keys");
+    for (k, t) in &reference {
+        assert_eq!(back[k].dims(), t.dims());
+        assert_eq!(max_diff(&back[k], t), 0.0, "{k}");
+    }
+    FastWam::load(&tiny(), &p, &Device::Cpu, DType::F32).unwrap();
+}
+
+#[test]
+fn libero_config_has_exactly_the_real_keys_and_shapes() {
+    let cfg = FastWamConfig::from_yaml_file(
+        &Path::new(env!("CARGO_MANIFEST_DIR")).join("configs/fastwam_libero.yaml"),
+    )
+    .unwrap();
+    let js: serde_json::Value = serde_json::from_str(
+        &std::fs::read_to_string(fx("real_config_param_shapes.json")).unwrap(),
+    )
+    .unwrap();
+    let mut want = std::collections::BTreeMap::new();
+    for (k, v) in js["mot"].as_object().unwrap() {
+        want.insert(
+            format!("mot.{k}"),
+            serde_json::from_value::<Vec<usize>>(v.clone()).unwrap(),
+        );
+    }
+    for (k, v) in js["proprio_encoder"].as_object().unwrap() {
+        want.insert(
+            format!("proprio_encoder.{k}"),
+            serde_json::from_value::<Vec<usize>>(v.clone()).unwrap(),
+        );
+    }
+    let ours = cfg.param_shapes();
+    assert_eq!(ours.len(), 1651);
+    assert_eq!(ours, want);
+    let count = |p: &str| -> u64 {
+        ours.iter()
+            .filter(|(k, _)| k.starts_with(p))
+            .map(|(_, s)| s.iter().product::<usize>() as u64)
+            .sum()
+    };
+    assert_eq!(count("mot.mixtures.video."), 4_999_787_712);
+    assert_eq!(count("mot.mixtures.action."), 1_020_886_023);
+    assert_eq!(count("proprio_encoder."), 36_864);
+}
+
+#[test]
+fn yaml_typos_are_errors() {
+    let s = std::fs::read_to_string(
+        Path::new(env!("CARGO_MANIFEST_DIR")).join("configs/fastwam_tiny.yaml"),
+    )
+    .unwrap();
+    let err = FastWamConfig::from_yaml_str(&s.replace("ffn_dim: 128", "ffn_dims: 128"))
+        .unwrap_err()
+        .to_string();
+    assert!(err.contains("ffn_dims"), "{err}");
+    let err = FastWamConfig::from_yaml_str(&s.replace("attn_head_dim: 24", "attn_head_dim: 16"))
+        .unwrap_err()
+        .to_string();
+    assert!(err.contains("attn_head_dim"), "{err}");
+}
