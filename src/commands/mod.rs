@@ -1,5 +1,7 @@
 //! One module per `robust-wam` subcommand; [`Cli`] is the clap entry point.
 
+pub mod parity;
+
 use clap::{Parser, Subcommand};
 
 /// Post-train video World-Action Models with Robust-WAM.
@@ -18,6 +20,8 @@ enum Command {
     Finetune,
     /// Write a pruned inference checkpoint without teacher or alignment head (not yet built).
     Export,
+    /// Compare our model against a reference fixture case; exits non-zero above the tolerance.
+    Parity(parity::ParityArgs),
 }
 
 impl Cli {
@@ -31,6 +35,7 @@ impl Cli {
             Command::Export => anyhow::bail!(
                 "`export` is not yet built: it lands with the Robust-WAM post-training issue"
             ),
+            Command::Parity(args) => parity::run(args),
         }
     }
 }
