@@ -61,3 +61,58 @@ fn action_sampling_matches_reference() {
     let res = run_case(dir(), "action_sampling", TOL).unwrap();
     check("action_sampling", &res);
 }
+
+#[test]
+fn vae_encode_matches_reference() {
+    let res = run_case(dir(), "vae_encode", TOL).unwrap();
+    assert!(res.iter().any(|c| c.name == "output.latents_video"));
+    check("vae_encode", &res);
+}
+
+#[test]
+fn a_tolerance_below_float_noise_fails() {
+    // the comparison can fail: at 1e-9 the f32 reference noise (~1e-6) is visible
+    let res = run_case(dir(), "mot_forward", 1e-9).unwrap();
+    assert!(res.iter().any(|c| !c.pass));
+}
+
+#[test]
+fn unknown_and_robust_cases_are_clear_errors() {
+    let e = run_case(dir(), "mot_forwad", TOL)
+        .err()
+        .unwrap()
+        .to_string();
+    assert!(e.contains("known cases"), "{e}");
+    let e = run_case(dir(), "robust_training_loss", TOL)
+        .err()
+        .unwrap()
+        .to_string();
+    assert!(e.contains("Robust-WAM"), "{e}");
+}
+
+#[test]
+fn real_vae_encoder_keys_and_shapes() {
+    use robust_wam::wam::fastwam::vae::VaeConfig;
+    let js: serde_json::Value = serde_json::from_str(
+        &std::fs::read_to_string(dir().join("real_config_param_shapes.json")).unwrap(),
+    )
+    .unwrap();
+    let vae = js
+        .as_object()
+        .unwrap()
+        .iter()
+        .find(|(k, _)| k.starts_with("vae"))
+        .unwrap()
+        .1
+        .as_object()
+        .unwrap();
+    let want: std::collections::BTreeMap<String, Vec<usize>> = vae
+        .iter()
+        .filter(|(k, _)| k.starts_with("model.encoder.") || k.starts_with("model.conv1."))
+        .map(|(k, v)| (k.clone(), serde_json::from_value(v.clone()).unwrap()))
+        .collect();
+    let ours = VaeConfig::default().param_shapes();
+    assert_eq!(ours, want);
+    let n: usize = ours.values().map(|s| s.iter().product::<usize>()).sum();
+    assert_eq!(n, 149_637_088);
+}

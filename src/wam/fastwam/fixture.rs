@@ -179,11 +179,7 @@ pub fn run_case(dir: &Path, case: &str, tol: f64) -> Result<Vec<Comparison>> {
         "mot_forward" => run_mot_forward(&FixtureCase::load(dir, case)?, tol),
         "training_loss" => run_training_loss(&FixtureCase::load(dir, case)?, tol),
         "action_sampling" => run_action_sampling(&FixtureCase::load(dir, case)?, tol),
-        "vae_encode" => Err(WamError::Input(
-            "case `vae_encode` is not built yet: the Wan2.2 VAE encoder has not landed in candle \
-             (mot_forward, training_loss and action_sampling are available)"
-                .into(),
-        )),
+        "vae_encode" => run_vae_encode(&FixtureCase::load(dir, case)?, tol),
         "robust_training_loss" | "robust_ablation_no_temporal_pe" => Err(WamError::Input(format!(
             "case `{case}` checks the Robust-WAM objective (queries + alignment head), which the \
              Robust-WAM stage runs; this command runs the FastWAM cases {CASES:?}"
@@ -370,4 +366,72 @@ fn run_action_sampling(fx: &FixtureCase, tol: f64) -> Result<Vec<Comparison>> {
         )?);
     }
     Ok(res)
+}
+
+fn run_vae_encode(fx: &FixtureCase, tol: f64) -> Result<Vec<Comparison>> {
+    use super::vae::{VaeConfig, WanVaeEncoder, LATENTS_MEAN, LATENTS_STD};
+    let vc = &fx.json["vae_config"];
+    let num = |k: &str| -> Result<usize> {
+        vc.get(k)
+            .and_then(|v| v.as_u64())
+            .map(|v| v as usize)
+            .ok_or_else(|| WamError::Config(format!("vae_encode.json: vae_config.{k} missing")))
+    };
+    let cfg = VaeConfig {
+        dim: num("dim")?,
+        z_dim: num("z_dim")?,
+        dim_mult: serde_json::from_value(vc["dim_mult"].clone())
+            .map_err(|e| WamError::Config(format!("vae_config.dim_mult: {e}")))?,
+        num_res_blocks: num("num_res_blocks")?,
+        temperal_downsample: serde_json::from_value(vc["temperal_downsample"].clone())
+            .map_err(|e| WamError::Config(format!("vae_config.temperal_downsample: {e}")))?,
+    };
+    let weights: HashMap<String, Tensor> = fx
+        .tensors
+        .iter()
+        .filter(|(k, _)| k.starts_with("model."))
+        .map(|(k, v)| (k.clone(), v.clone()))
+        .collect();
+    let enc = WanVaeEncoder::from_tensors(&cfg, weights, "vae_encode.safetensors", &Device::Cpu)?;
+    let out = enc.encode(fx.get("input.video")?)?;
+    let img = enc.encode_image(fx.get("input.image")?)?;
+    let dev = Device::Cpu;
+    Ok(vec![
+        compare(
+            "output.latents_video",
+            &out.latents,
+            fx.get("output.latents_video")?,
+            tol,
+        )?,
+        compare(
+            "output.latents_image",
+            &img,
+            fx.get("output.latents_image")?,
+            tol,
+        )?,
+        compare(
+            "intermediate.video.encoder_out",
+            &out.encoder_out,
+            fx.get("intermediate.video.encoder_out")?,
+            tol,
+        )?,
+        compare(
+            "intermediate.video.mu_logvar_raw",
+            &out.mu_logvar,
+            fx.get("intermediate.video.mu_logvar_raw")?,
+            tol,
+        )?,
+        compare(
+            "const.latents_mean",
+            &Tensor::new(&LATENTS_MEAN, &dev)?,
+            fx.get("const.latents_mean")?,
+            tol,
+        )?,
+        compare(
+            "const.latents_std",
+            &Tensor::new(&LATENTS_STD, &dev)?,
+            fx.get("const.latents_std")?,
+            tol,
+        )?,
+    ])
 }

@@ -14,6 +14,7 @@ pub mod checkpoint;
 pub mod config;
 pub mod fixture;
 pub mod mot;
+pub mod vae;
 pub mod video_dit;
 
 use std::collections::{BTreeMap, HashMap};
