@@ -188,3 +188,35 @@ fn yaml_typos_are_errors() {
         .to_string();
     assert!(err.contains("attn_head_dim"), "{err}");
 }
+
+#[test]
+fn pt_payload_round_trips_f32_and_bf16() {
+    use robust_wam::wam::fastwam::checkpoint::save_payload;
+    let model =
+        FastWam::load(&tiny(), &fx("checkpoint_tiny.pt"), &Device::Cpu, DType::F32).unwrap();
+    let sd = model.state_dict();
+    let dir = tempfile::tempdir().unwrap();
+    for (dtype, name) in [
+        (DType::F32, "torch.float32"),
+        (DType::BF16, "torch.bfloat16"),
+    ] {
+        let p = dir.path().join(format!("step_{name}.pt"));
+        save_payload(&sd, 1234, dtype, &p).unwrap();
+        let back = read_checkpoint(&p).unwrap();
+        assert_eq!(back.step, Some(1234));
+        assert_eq!(back.torch_dtype.as_deref(), Some(name));
+        assert_eq!(back.tensors.len(), sd.len());
+        let reference = if dtype == DType::F32 {
+            read_checkpoint(&fx("checkpoint_tiny.pt")).unwrap().tensors
+        } else {
+            read_checkpoint(&fx("checkpoint_tiny_bf16.pt"))
+                .unwrap()
+                .tensors
+        };
+        for (k, t) in &reference {
+            assert_eq!(back.tensors[k].dtype(), t.dtype(), "{k}");
+            assert_eq!(back.tensors[k].dims(), t.dims(), "{k}");
+            assert_eq!(max_diff(&back.tensors[k], t), 0.0, "{k}");
+        }
+    }
+}

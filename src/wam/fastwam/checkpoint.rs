@@ -178,3 +178,169 @@ pub fn save_safetensors(tensors: &BTreeMap<String, Tensor>, path: &Path) -> Resu
         source,
     })
 }
+
+/// A minimal pickle (protocol 2) writer for the torch payload.
+struct Pickle(Vec<u8>);
+
+impl Pickle {
+    fn op(&mut self, b: u8) {
+        self.0.push(b);
+    }
+    fn str(&mut self, s: &str) {
+        self.0.push(b'X');
+        self.0.extend((s.len() as u32).to_le_bytes());
+        self.0.extend(s.as_bytes());
+    }
+    fn global(&mut self, module: &str, name: &str) {
+        self.0.push(b'c');
+        self.0.extend(format!("{module}\n{name}\n").as_bytes());
+    }
+    fn int(&mut self, v: i64) {
+        if let Ok(i) = i32::try_from(v) {
+            self.0.push(b'J');
+            self.0.extend(i.to_le_bytes());
+        } else {
+            self.0.push(0x8a); // LONG1
+            self.0.push(8);
+            self.0.extend(v.to_le_bytes());
+        }
+    }
+    fn ordered_dict_start(&mut self) {
+        self.global("collections", "OrderedDict");
+        self.op(b')'); // EMPTY_TUPLE
+        self.op(b'R'); // REDUCE
+    }
+    /// `_rebuild_tensor_v2(persistent storage, 0, size, stride, False, OrderedDict())`.
+    fn tensor(&mut self, storage_class: &str, key: &str, dims: &[usize]) {
+        self.global("torch._utils", "_rebuild_tensor_v2");
+        self.op(b'(');
+        self.op(b'(');
+        self.str("storage");
+        self.global("torch", storage_class);
+        self.str(key);
+        self.str("cpu");
+        self.int(dims.iter().product::<usize>() as i64);
+        self.op(b't');
+        self.op(b'Q'); // BINPERSID
+        self.int(0);
+        self.op(b'(');
+        for &d in dims {
+            self.int(d as i64);
+        }
+        self.op(b't');
+        self.op(b'(');
+        let mut stride = vec![1usize; dims.len()];
+        for i in (0..dims.len().saturating_sub(1)).rev() {
+            stride[i] = stride[i + 1] * dims[i + 1];
+        }
+        for s in stride {
+            self.int(s as i64);
+        }
+        self.op(b't');
+        self.op(0x89); // NEWFALSE
+        self.ordered_dict_start();
+        self.op(b't');
+        self.op(b'R');
+    }
+}
+
+/// Write the reference's `torch.save` payload (`FastWAM.save_checkpoint`): a dict with `"mot"`
+/// (keys without the `mot.` prefix), `"step"`, `"torch_dtype"` and `"proprio_encoder"`, tensors
+/// cast to `dtype` (F32 or BF16), in torch's zip layout (stored, 64-byte aligned storages).
+/// Written atomically (temp file + rename).
+pub fn save_payload(
+    tensors: &BTreeMap<String, Tensor>,
+    step: i64,
+    dtype: candle_core::DType,
+    path: &Path,
+) -> Result<()> {
+    use candle_core::DType;
+    let (storage_class, dtype_name) = match dtype {
+        DType::F32 => ("FloatStorage", "torch.float32"),
+        DType::BF16 => ("BFloat16Storage", "torch.bfloat16"),
+        DType::F16 => ("HalfStorage", "torch.float16"),
+        other => {
+            return Err(ck_err(
+                path,
+                format!("cannot save dtype {other:?}; use f32, bf16 or f16"),
+            ))
+        }
+    };
+    let mut p = Pickle(vec![0x80, 2]);
+    let mut blobs: Vec<Vec<u8>> = vec![];
+    p.op(b'}');
+    p.op(b'(');
+    let mut write_group = |p: &mut Pickle, name: &str, prefix: &str| -> Result<()> {
+        p.str(name);
+        p.ordered_dict_start();
+        p.op(b'(');
+        for (k, t) in tensors.iter().filter(|(k, _)| k.starts_with(prefix)) {
+            let t = t.to_device(&Device::Cpu)?.to_dtype(dtype)?.contiguous()?;
+            let flat = t.flatten_all()?;
+            let bytes: Vec<u8> = match dtype {
+                DType::F32 => flat
+                    .to_vec1::<f32>()?
+                    .iter()
+                    .flat_map(|v| v.to_le_bytes())
+                    .collect(),
+                DType::BF16 => flat
+                    .to_vec1::<half::bf16>()?
+                    .iter()
+                    .flat_map(|v| v.to_bits().to_le_bytes())
+                    .collect(),
+                _ => flat
+                    .to_vec1::<half::f16>()?
+                    .iter()
+                    .flat_map(|v| v.to_bits().to_le_bytes())
+                    .collect(),
+            };
+            p.str(&k[prefix.len()..]);
+            p.tensor(storage_class, &blobs.len().to_string(), t.dims());
+            blobs.push(bytes);
+        }
+        p.op(b'u'); // SETITEMS
+        Ok(())
+    };
+    write_group(&mut p, "mot", "mot.")?;
+    p.str("step");
+    p.int(step);
+    p.str("torch_dtype");
+    p.str(dtype_name);
+    write_group(&mut p, "proprio_encoder", "proprio_encoder.")?;
+    p.op(b'u');
+    p.op(b'.');
+
+    let io = |e: std::io::Error| WamError::Io {
+        path: path.display().to_string(),
+        source: e,
+    };
+    let zerr = |e: zip::result::ZipError| ck_err(path, e.to_string());
+    let tmp = path.with_extension("pt.tmp");
+    let archive = path
+        .file_stem()
+        .and_then(|s| s.to_str())
+        .filter(|s| !s.is_empty())
+        .unwrap_or("archive")
+        .to_string();
+    let file = std::fs::File::create(&tmp).map_err(io)?;
+    let mut zw = zip::ZipWriter::new(std::io::BufWriter::new(file));
+    let opts = zip::write::SimpleFileOptions::default()
+        .compression_method(zip::CompressionMethod::Stored)
+        .large_file(true)
+        .with_alignment(64);
+    let mut put = |name: String, data: &[u8]| -> Result<()> {
+        use std::io::Write;
+        zw.start_file(name, opts).map_err(zerr)?;
+        zw.write_all(data).map_err(io)
+    };
+    put(format!("{archive}/data.pkl"), &p.0)?;
+    put(format!("{archive}/.format_version"), b"1")?;
+    put(format!("{archive}/.storage_alignment"), b"64")?;
+    put(format!("{archive}/byteorder"), b"little")?;
+    for (i, b) in blobs.iter().enumerate() {
+        put(format!("{archive}/data/{i}"), b)?;
+    }
+    put(format!("{archive}/version"), b"3\n")?;
+    zw.finish().map_err(zerr)?;
+    std::fs::rename(&tmp, path).map_err(io)
+}
