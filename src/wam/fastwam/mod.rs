@@ -347,6 +347,12 @@ impl FastWam {
         let cm = self.ctx_additive(&cmask)?;
         if let Some(t) = trace.as_deref_mut() {
             t.insert("intermediate.context_with_proprio".into(), ctx.clone());
+            t.insert("intermediate.context_mask_with_proprio".into(), cmask.clone());
+            t.insert("intermediate.video.freqs".into(), rope_as_complex(&vs.state.rope)?);
+            t.insert("intermediate.action.freqs".into(), rope_as_complex(&st_a.rope)?);
+            t.insert("intermediate.video.t".into(), expand_groups(&vs.t)?.squeeze(2)?);
+            t.insert("intermediate.video.t_mod".into(), expand_groups(&vs.state.t_mod)?);
+            t.insert("intermediate.action.t_mod".into(), st_a.t_mod.groups()[0].1.clone());
             t.insert("intermediate.video.tokens_in".into(), vs.state.xs.clone());
             t.insert("intermediate.video.context".into(), vs.state.ctx.clone());
             t.insert("intermediate.action.tokens_in".into(), st_a.xs.clone());
@@ -644,6 +650,25 @@ impl FastWam {
             cache,
         })
     }
+}
+
+/// RoPE factors as the fixture stores them (`view_as_real`): `[S, n, 2]` = (cos, sin).
+fn rope_as_complex(r: &crate::nn::RopeFactors) -> candle_core::Result<Tensor> {
+    let (c, s) = r.tables();
+    Tensor::stack(&[c, s], 2)
+}
+
+/// Per-token view of grouped modulation rows: groups `[B, n, D]` → `[B, S, n, D]`.
+fn expand_groups(m: &block::GroupedMod) -> candle_core::Result<Tensor> {
+    let parts = m
+        .groups()
+        .iter()
+        .map(|(len, t)| {
+            let (b, n, d) = t.dims3()?;
+            t.unsqueeze(1)?.broadcast_as((b, *len, n, d))
+        })
+        .collect::<candle_core::Result<Vec<_>>>()?;
+    Tensor::cat(&parts, 1)
 }
 
 /// `Σ_j e[b,j]·valid[b,j] / max(Σ_j valid[b,j], 1)`.
