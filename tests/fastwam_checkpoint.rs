@@ -120,6 +120,16 @@ fn save_round_trips_with_reference_keys() {
     let dir = tempfile::tempdir().unwrap();
     let p = dir.path().join("fastwam.safetensors");
     save_safetensors(&model.state_dict(), &p).unwrap();
+    // the trait writes the same tensors (and the .pt payload) by extension
+    use robust_wam::wam::WorldActionModel;
+    let p2 = dir.path().join("via_trait.safetensors");
+    model.save_checkpoint(&p2, 7).unwrap();
+    let p3 = dir.path().join("via_trait.pt");
+    model.save_checkpoint(&p3, 7).unwrap();
+    assert_eq!(read_checkpoint(&p3).unwrap().step, Some(7));
+    assert!(model
+        .save_checkpoint(&dir.path().join("x.bin2"), 7)
+        .is_err());
     let reference = read_checkpoint(&fx("fastwam_weights.safetensors"))
         .unwrap()
         .tensors;
@@ -219,4 +229,52 @@ fn pt_payload_round_trips_f32_and_bf16() {
             assert_eq!(max_diff(&back.tensors[k], t), 0.0, "{k}");
         }
     }
+}
+
+#[test]
+fn wan22_base_dit_shards_load_under_the_video_prefix() {
+    use robust_wam::wam::fastwam::checkpoint::read_wan22_video_dit;
+    let all = read_checkpoint(&fx("fastwam_weights.safetensors"))
+        .unwrap()
+        .tensors;
+    let video: Vec<(String, Tensor)> = all
+        .iter()
+        .filter_map(|(k, v)| {
+            k.strip_prefix("mot.mixtures.video.")
+                .map(|s| (s.to_string(), v.clone()))
+        })
+        .collect();
+    let dir = tempfile::tempdir().unwrap();
+    let (a, b) = video.split_at(video.len() / 2);
+    for (i, part) in [a, b].iter().enumerate() {
+        let m: HashMap<String, Tensor> = part.iter().cloned().collect();
+        candle_core::safetensors::save(
+            &m,
+            dir.path().join(format!(
+                "diffusion_pytorch_model-0000{i}-of-00002.safetensors"
+            )),
+        )
+        .unwrap();
+    }
+    let cfg = tiny();
+    let got = read_wan22_video_dit(dir.path(), &cfg.video_param_shapes()).unwrap();
+    assert_eq!(got.len(), 69);
+    for (k, v) in &got {
+        assert_eq!(max_diff(v, &all[k]), 0.0, "{k}");
+    }
+    // a shard from another config is named in the error
+    let err = read_wan22_video_dit(
+        dir.path(),
+        &FastWamConfig::from_yaml_file(
+            &Path::new(env!("CARGO_MANIFEST_DIR")).join("configs/fastwam_libero.yaml"),
+        )
+        .unwrap()
+        .video_param_shapes(),
+    )
+    .unwrap_err()
+    .to_string();
+    assert!(
+        err.contains("mis-shaped: mot.mixtures.video.patch_embedding.weight"),
+        "{err}"
+    );
 }

@@ -169,12 +169,25 @@ fn every_trainable_tensor_gets_a_nonzero_gradient() {
 #[test]
 fn bf16_model_tracks_f32_on_the_fixture_weights() {
     use robust_wam::wam::fastwam::fixture::FixtureCase;
-    let dir = Path::new(concat!(env!("CARGO_MANIFEST_DIR"), "/tests/fixtures/fastwam"));
+    let dir = Path::new(concat!(
+        env!("CARGO_MANIFEST_DIR"),
+        "/tests/fixtures/fastwam"
+    ));
     let fx = FixtureCase::load(dir, "training_loss").unwrap();
     let (batch, draws) = fx.training_inputs().unwrap();
-    let ck = robust_wam::wam::fastwam::checkpoint::read_checkpoint(&dir.join("checkpoint_tiny_bf16.pt")).unwrap();
-    let m16 = FastWam::from_tensors(&fx.config, ck.tensors.clone(), "bf16", &Device::Cpu, DType::BF16).unwrap();
-    let m32 = FastWam::from_tensors(&fx.config, ck.tensors, "bf16", &Device::Cpu, DType::F32).unwrap();
+    let ck =
+        robust_wam::wam::fastwam::checkpoint::read_checkpoint(&dir.join("checkpoint_tiny_bf16.pt"))
+            .unwrap();
+    let m16 = FastWam::from_tensors(
+        &fx.config,
+        ck.tensors.clone(),
+        "bf16",
+        &Device::Cpu,
+        DType::BF16,
+    )
+    .unwrap();
+    let m32 =
+        FastWam::from_tensors(&fx.config, ck.tensors, "bf16", &Device::Cpu, DType::F32).unwrap();
     let o16 = m16.training_loss(&batch, &draws, None).unwrap();
     let o32 = m32.training_loss(&batch, &draws, None).unwrap();
     // timesteps are rounded to bf16 before noising/embedding/weighting (reference pitfall 10)
@@ -183,11 +196,21 @@ fn bf16_model_tracks_f32_on_the_fixture_weights() {
     }
     let p16 = o16.forward.pred_action.to_dtype(DType::F32).unwrap();
     let rel = max_abs(&p16, &o32.forward.pred_action)
-        / o32.forward.pred_action.abs().unwrap().max_all().unwrap().to_scalar::<f32>().unwrap();
+        / o32
+            .forward
+            .pred_action
+            .abs()
+            .unwrap()
+            .max_all()
+            .unwrap()
+            .to_scalar::<f32>()
+            .unwrap();
     assert!(rel < 0.1, "bf16 vs f32 pred_action rel {rel}");
     let g = o16.loss_total.backward().unwrap();
     for (k, v) in m16.trainable_vars() {
-        let gk = g.get(v.as_tensor()).unwrap_or_else(|| panic!("{k}: no bf16 gradient"));
+        let gk = g
+            .get(v.as_tensor())
+            .unwrap_or_else(|| panic!("{k}: no bf16 gradient"));
         assert_eq!(gk.dtype(), DType::BF16);
     }
 }

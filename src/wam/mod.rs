@@ -181,4 +181,7 @@ pub trait WorldActionModel {
     ) -> Result<Tensor>;
     /// Every trainable tensor with its checkpoint key.
     fn trainable_vars(&self) -> Vec<(String, Var)>;
+    /// Write the weights in the family's own checkpoint format (the reference's key names), so
+    /// the original codebase can load them back; the format follows the file extension.
+    fn save_checkpoint(&self, path: &std::path::Path, step: i64) -> Result<()>;
 }

@@ -344,3 +344,52 @@ pub fn save_payload(
     zw.finish().map_err(zerr)?;
     std::fs::rename(&tmp, path).map_err(io)
 }
+
+/// The video-expert prefix inside the MoT state dict.
+pub const VIDEO_PREFIX: &str = "mot.mixtures.video.";
+
+/// Read the Wan2.2 TI2V-5B base DiT (`diffusion_pytorch_model*.safetensors`, diffusers-style
+/// shards whose keys are the video-expert keys without `mixtures.video.`) and return its tensors
+/// under `mot.mixtures.video.*`. `path` is one shard or a directory (every
+/// `diffusion_pytorch_model*.safetensors` in it). Strict against `expected_video` (the
+/// `mot.mixtures.video.*` subset of [`FastWamConfig::param_shapes`](super::config::FastWamConfig::param_shapes)).
+pub fn read_wan22_video_dit(
+    path: &Path,
+    expected_video: &BTreeMap<String, Vec<usize>>,
+) -> Result<HashMap<String, Tensor>> {
+    let files: Vec<std::path::PathBuf> = if path.is_dir() {
+        let mut v: Vec<_> = std::fs::read_dir(path)
+            .map_err(|source| WamError::Io {
+                path: path.display().to_string(),
+                source,
+            })?
+            .filter_map(|e| e.ok().map(|e| e.path()))
+            .filter(|p| {
+                let n = p.file_name().and_then(|n| n.to_str()).unwrap_or("");
+                n.starts_with("diffusion_pytorch_model") && n.ends_with(".safetensors")
+            })
+            .collect();
+        v.sort();
+        v
+    } else {
+        vec![path.to_path_buf()]
+    };
+    if files.is_empty() {
+        return Err(ck_err(
+            path,
+            "no diffusion_pytorch_model*.safetensors here; point at the Wan2.2-TI2V-5B folder",
+        ));
+    }
+    let mut out = HashMap::new();
+    for f in &files {
+        let t = candle_core::safetensors::load(f, &Device::Cpu)
+            .map_err(|e| ck_err(f, e.to_string()))?;
+        for (k, v) in t {
+            if out.insert(format!("{VIDEO_PREFIX}{k}"), v).is_some() {
+                return Err(ck_err(f, format!("tensor `{k}` appears in two shards")));
+            }
+        }
+    }
+    check_strict(expected_video, &out, &path.display().to_string())?;
+    Ok(out)
+}

@@ -357,6 +357,14 @@ impl FastWamConfig {
         self.video_dit_config.num_heads * self.video_dit_config.attn_head_dim
     }
 
+    /// The `mot.mixtures.video.*` part of [`Self::param_shapes`].
+    pub fn video_param_shapes(&self) -> BTreeMap<String, Vec<usize>> {
+        self.param_shapes()
+            .into_iter()
+            .filter(|(k, _)| k.starts_with("mot.mixtures.video."))
+            .collect()
+    }
+
     /// Every checkpoint key (`mot.mixtures.{video,action}.*`, `proprio_encoder.*`) with its shape.
     pub fn param_shapes(&self) -> BTreeMap<String, Vec<usize>> {
         let v = &self.video_dit_config;

@@ -347,12 +347,30 @@ impl FastWam {
         let cm = self.ctx_additive(&cmask)?;
         if let Some(t) = trace.as_deref_mut() {
             t.insert("intermediate.context_with_proprio".into(), ctx.clone());
-            t.insert("intermediate.context_mask_with_proprio".into(), cmask.clone());
-            t.insert("intermediate.video.freqs".into(), rope_as_complex(&vs.state.rope)?);
-            t.insert("intermediate.action.freqs".into(), rope_as_complex(&st_a.rope)?);
-            t.insert("intermediate.video.t".into(), expand_groups(&vs.t)?.squeeze(2)?);
-            t.insert("intermediate.video.t_mod".into(), expand_groups(&vs.state.t_mod)?);
-            t.insert("intermediate.action.t_mod".into(), st_a.t_mod.groups()[0].1.clone());
+            t.insert(
+                "intermediate.context_mask_with_proprio".into(),
+                cmask.clone(),
+            );
+            t.insert(
+                "intermediate.video.freqs".into(),
+                rope_as_complex(&vs.state.rope)?,
+            );
+            t.insert(
+                "intermediate.action.freqs".into(),
+                rope_as_complex(&st_a.rope)?,
+            );
+            t.insert(
+                "intermediate.video.t".into(),
+                expand_groups(&vs.t)?.squeeze(2)?,
+            );
+            t.insert(
+                "intermediate.video.t_mod".into(),
+                expand_groups(&vs.state.t_mod)?,
+            );
+            t.insert(
+                "intermediate.action.t_mod".into(),
+                st_a.t_mod.groups()[0].1.clone(),
+            );
             t.insert("intermediate.video.tokens_in".into(), vs.state.xs.clone());
             t.insert("intermediate.video.context".into(), vs.state.ctx.clone());
             t.insert("intermediate.action.tokens_in".into(), st_a.xs.clone());
@@ -763,5 +781,24 @@ impl WorldActionModel for FastWam {
     }
     fn trainable_vars(&self) -> Vec<(String, Var)> {
         self.named_vars()
+    }
+    /// `.pt` → the reference payload (`FastWAM.save_checkpoint` layout, model dtype);
+    /// `.safetensors` → `mot.*` / `proprio_encoder.*` tensors.
+    fn save_checkpoint(&self, path: &std::path::Path, step: i64) -> Result<()> {
+        match path.extension().and_then(|e| e.to_str()) {
+            Some("pt") | Some("pth") => {
+                let dtype = if self.dtype == DType::F64 {
+                    DType::F32
+                } else {
+                    self.dtype
+                };
+                checkpoint::save_payload(&self.state_dict(), step, dtype, path)
+            }
+            Some("safetensors") => checkpoint::save_safetensors(&self.state_dict(), path),
+            _ => Err(WamError::Input(format!(
+                "{}: use a .pt (reference payload) or .safetensors extension",
+                path.display()
+            ))),
+        }
     }
 }
