@@ -179,15 +179,21 @@ fn bf16_model_tracks_f32_on_the_fixture_weights() {
         robust_wam::wam::fastwam::checkpoint::read_checkpoint(&dir.join("checkpoint_tiny_bf16.pt"))
             .unwrap();
     let m16 = FastWam::from_tensors(
-        &fx.config,
+        fx.dit_config().unwrap(),
         ck.tensors.clone(),
         "bf16",
         &Device::Cpu,
         DType::BF16,
     )
     .unwrap();
-    let m32 =
-        FastWam::from_tensors(&fx.config, ck.tensors, "bf16", &Device::Cpu, DType::F32).unwrap();
+    let m32 = FastWam::from_tensors(
+        fx.dit_config().unwrap(),
+        ck.tensors,
+        "bf16",
+        &Device::Cpu,
+        DType::F32,
+    )
+    .unwrap();
     let o16 = m16.training_loss(&batch, &draws, None).unwrap();
     let o32 = m32.training_loss(&batch, &draws, None).unwrap();
     // timesteps are rounded to bf16 before noising/embedding/weighting (reference pitfall 10)

@@ -65,8 +65,8 @@ pub fn compare(name: &str, ours: &Tensor, reference: &Tensor, tol: f64) -> Resul
 pub struct FixtureCase {
     /// Case name (`mot_forward`, …).
     pub name: String,
-    /// Model config from the case JSON.
-    pub config: FastWamConfig,
+    /// Model config from the case JSON (None for `vae_encode`, which has only a VAE config).
+    pub config: Option<FastWamConfig>,
     /// The case JSON.
     pub json: serde_json::Value,
     /// The case tensors.
@@ -93,10 +93,9 @@ impl FixtureCase {
             }
         })?;
         let config = if json.get("video_dit_config").is_some() {
-            FastWamConfig::from_fixture_json(&json)?
+            Some(FastWamConfig::from_fixture_json(&json)?)
         } else {
-            // vae_encode has no DiT config; callers that need one read it elsewhere
-            crate::wam::fastwam::config::FastWamConfig::from_yaml_str(TINY_YAML)?
+            None
         };
         Ok(Self {
             name: case.to_string(),
@@ -123,11 +122,21 @@ impl FixtureCase {
             .to_vec1::<f32>()?)
     }
 
+    /// The DiT config, or an error for cases without one.
+    pub fn dit_config(&self) -> Result<&FastWamConfig> {
+        self.config.as_ref().ok_or_else(|| {
+            WamError::Config(format!(
+                "fixture {}: the JSON has no video_dit_config",
+                self.name
+            ))
+        })
+    }
+
     /// Load the shared weights into a model (f32, CPU).
     pub fn model(&self) -> Result<FastWam> {
         let ck = super::checkpoint::read_checkpoint(&self.weights_path)?;
         FastWam::from_tensors(
-            &self.config,
+            self.dit_config()?,
             ck.tensors,
             &self.weights_path.display().to_string(),
             &Device::Cpu,
@@ -161,9 +170,6 @@ impl FixtureCase {
         Ok((batch, draws))
     }
 }
-
-/// The tiny fixture config, also shipped as `configs/fastwam_tiny.yaml`.
-pub const TINY_YAML: &str = include_str!("../../../configs/fastwam_tiny.yaml");
 
 /// The cases `robust-wam parity` knows.
 pub const CASES: &[&str] = &[
