@@ -92,6 +92,19 @@ impl ActionDit {
         context: &Tensor,
         extra: Option<&ExtraActionTokens>,
     ) -> Result<StreamState> {
+        let ctx = self.text_embedding.forward(context)?;
+        self.pre_dit_embedded(actions, timestep, ctx, extra)
+    }
+
+    /// [`Self::pre_dit`] with the context already embedded (`ctx [B, L', Da]`, from
+    /// [`Self::embed_context`]), so the sampler embeds it once.
+    pub fn pre_dit_embedded(
+        &self,
+        actions: &Tensor,
+        timestep: &[f32],
+        ctx: Tensor,
+        extra: Option<&ExtraActionTokens>,
+    ) -> Result<StreamState> {
         let (b, t, _) = actions.dims3()?;
         let (dtype, dev) = (actions.dtype(), actions.device());
         let tokens = self.action_encoder.forward(actions)?; // [B, T, Da]
@@ -105,7 +118,6 @@ impl ActionDit {
         };
         let (_, t_mod) = self.time(timestep, dtype, dev)?;
         let t_mod = GroupedMod::new(vec![(xs.dim(1)?, t_mod)]);
-        let ctx = self.text_embedding.forward(context)?;
         let rope = self.rope(&positions, t, dtype, dev)?;
         Ok(StreamState {
             xs,

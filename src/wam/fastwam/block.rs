@@ -182,6 +182,17 @@ impl DitBlock {
         })
     }
 
+    /// Cross-attention keys/values of a context: `(norm_k(k(ctx)), v(ctx))`. They depend only on
+    /// the context, so the sampler computes them once for all steps.
+    ///
+    /// # Shapes
+    /// `ctx [B, L', D]` → `([B, L', A], [B, L', A])`.
+    pub fn cross_kv(&self, ctx: &Tensor) -> Result<(Tensor, Tensor)> {
+        let c = &self.cross_attn;
+        let k = rms_norm(&c.k.forward(ctx)?, Some(&c.norm_k), self.eps)?;
+        Ok((k, c.v.forward(ctx)?))
+    }
+
     /// The rest of the block after the (joint) self-attention:
     /// `x += gate_msa ⊙ o(attn)`, `x += cross_o(Attn(norm_q(q(norm3 x)), norm_k(k ctx), v ctx))`,
     /// `x += gate_mlp ⊙ ffn(modulate(norm2 x, shift_mlp, scale_mlp))`.
@@ -197,17 +208,33 @@ impl DitBlock {
         ctx: &Tensor,
         ctx_mask: Option<&Tensor>,
     ) -> Result<Tensor> {
+        let kv = self.cross_kv(ctx)?;
+        self.post_attention_kv(xs, attn, m, &kv, ctx_mask)
+    }
+
+    /// [`Self::post_attention`] with precomputed cross-attention keys/values
+    /// ([`Self::cross_kv`]).
+    ///
+    /// # Shapes
+    /// `xs [B, S, D]`, `attn [B, S, A]`, `cross_kv` `[B, L', A]` each → `[B, S, D]`.
+    pub fn post_attention_kv(
+        &self,
+        xs: &Tensor,
+        attn: &Tensor,
+        m: &GroupedMod,
+        cross_kv: &(Tensor, Tensor),
+        ctx_mask: Option<&Tensor>,
+    ) -> Result<Tensor> {
         let xs = (xs + m.gate(&self.self_attn.o.forward(attn)?, 2)?)?;
         // cross-attention: no gate, no RoPE, affine norm3
         let c = &self.cross_attn;
         let xn = layer_norm(&xs, Some(&self.norm3_w), Some(&self.norm3_b), self.eps)?;
         let q = rms_norm(&c.q.forward(&xn)?, Some(&c.norm_q), self.eps)?;
-        let k = rms_norm(&c.k.forward(ctx)?, Some(&c.norm_k), self.eps)?;
-        let v = c.v.forward(ctx)?;
+        let (k, v) = cross_kv;
         let o = scaled_dot_product_attention(
             &split_heads(&q, self.num_heads)?,
-            &split_heads(&k, self.num_heads)?,
-            &split_heads(&v, self.num_heads)?,
+            &split_heads(k, self.num_heads)?,
+            &split_heads(v, self.num_heads)?,
             ctx_mask,
         )?; // [B, nh, S, dh]
         let xs = (xs + c.o.forward(&merge_heads(&o)?)?)?;

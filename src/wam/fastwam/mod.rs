@@ -131,6 +131,16 @@ pub struct FastWamObservation {
 /// Per-layer cached video keys/values `[B, tpf, A]` (after RMSNorm + RoPE).
 pub type VideoKvCache = Vec<(Tensor, Tensor)>;
 
+/// What stays fixed across the sampler's steps on the action side: the embedded context
+/// `[B, L', Da]` and each action block's cross-attention keys/values `[B, L', A]`.
+#[derive(Debug, Clone)]
+pub struct ActionContextCache {
+    /// `[B, L', Da]` `text_embedding(context)` of the action expert.
+    pub ctx: Tensor,
+    /// Per layer `(norm_k(k(ctx)), v(ctx))`.
+    pub cross_kv: Vec<(Tensor, Tensor)>,
+}
+
 /// The sampler's result with its per-step record.
 #[derive(Debug, Clone)]
 pub struct SampleOutput {
@@ -588,10 +598,27 @@ impl FastWam {
         Ok(cache)
     }
 
+    /// Embed the context for the action expert and precompute every block's cross-attention
+    /// keys/values (exact: they depend only on the context).
+    ///
+    /// # Shapes
+    /// `ctx [B, L', Dt]` (with the proprio token) → [`ActionContextCache`].
+    pub fn action_context_cache(&self, ctx: &Tensor) -> Result<ActionContextCache> {
+        let emb = self.action.embed_context(ctx)?;
+        let cross_kv = self
+            .action
+            .blocks
+            .iter()
+            .map(|b| b.cross_kv(&emb))
+            .collect::<candle_core::Result<Vec<_>>>()?;
+        Ok(ActionContextCache { ctx: emb, cross_kv })
+    }
+
     /// One action-expert velocity with the video cache.
     ///
     /// # Shapes
-    /// `x [B, T, a]` → `([B, T, a], extra hidden [B, K, Da])`.
+    /// `x [B, T, a]`, `ctx [B, L', Dt]` (with the proprio token) → `([B, T, a], extra hidden
+    /// [B, K, Da])`.
     pub fn action_velocity_cached(
         &self,
         x: &Tensor,
@@ -601,12 +628,29 @@ impl FastWam {
         cache: &VideoKvCache,
         extra: Option<&ExtraActionTokens>,
     ) -> Result<(Tensor, Option<Tensor>)> {
+        let cc = self.action_context_cache(ctx)?;
+        self.action_velocity_with_caches(x, t, &cc, ctx_mask, cache, extra)
+    }
+
+    /// [`Self::action_velocity_cached`] with the action-side context cache precomputed.
+    pub fn action_velocity_with_caches(
+        &self,
+        x: &Tensor,
+        t: f32,
+        cc: &ActionContextCache,
+        ctx_mask: Option<&Tensor>,
+        cache: &VideoKvCache,
+        extra: Option<&ExtraActionTokens>,
+    ) -> Result<(Tensor, Option<Tensor>)> {
         let b = x.dim(0)?;
-        let mut st = self.action.pre_dit(x, &vec![t; b], ctx, extra)?;
+        let x = x.to_dtype(self.dtype)?;
+        let mut st = self
+            .action
+            .pre_dit_embedded(&x, &vec![t; b], cc.ctx.clone(), extra)?;
         let nh = self.cfg.video_dit_config.num_heads;
         // action rows of the joint mask with F = 1: every frame-0 video token and every action token
-        for (ab, (k, v)) in self.action.blocks.iter().zip(cache) {
-            mot::action_cached_layer(ab, &mut st, k, v, None, ctx_mask, nh)?;
+        for ((ab, (k, v)), kv) in self.action.blocks.iter().zip(cache).zip(&cc.cross_kv) {
+            mot::action_cached_layer(ab, &mut st, k, v, kv, None, ctx_mask, nh)?;
         }
         let k = extra.map(|e| e.len()).unwrap_or(0);
         let sa = st.xs.dim(1)?;
@@ -646,6 +690,7 @@ impl FastWam {
         let (ctx, cmask) = self.append_proprio(&obs.context, &obs.context_mask, &proprio)?;
         let cm = self.ctx_additive(&cmask)?;
         let cache = self.prefill_video_cache(&obs.first_frame_latents, &ctx, cm.as_ref())?;
+        let cc = self.action_context_cache(&ctx)?;
         let sched = FlowSchedule::new(
             self.cfg.schedulers_and_loss.action_infer_shift,
             self.cfg.schedulers_and_loss.action_num_train_timesteps,
@@ -654,7 +699,8 @@ impl FastWam {
         let mut x = noise.to_dtype(self.dtype)?;
         let (mut lat, mut preds) = (vec![], vec![]);
         for (t, d) in ts.iter().zip(&ds) {
-            let (v, _) = self.action_velocity_cached(&x, *t, &ctx, cm.as_ref(), &cache, extra)?;
+            let (v, _) =
+                self.action_velocity_with_caches(&x, *t, &cc, cm.as_ref(), &cache, extra)?;
             lat.push(x.clone());
             preds.push(v.clone());
             x = (x + (v * *d as f64)?)?;

@@ -160,14 +160,19 @@ pub fn video_only_layer(
 /// (`forward_action_with_video_cache`): queries are the action stream only, keys/values are
 /// `[k_video; k_action]`.
 ///
+/// The context's cross-attention keys/values come precomputed (`cross_kv`, see
+/// [`DitBlock::cross_kv`]): they are the same at every sampler step.
+///
 /// # Shapes
-/// `action.xs [B, Sa, Da]`, `k_video, v_video [B or 1, S1, A]`, `mask` additive
-/// `[1, 1, Sa, S1+Sa]` or None.
+/// `action.xs [B, Sa, Da]`, `k_video, v_video [B or 1, S1, A]`, `cross_kv [B, L', A]` each,
+/// `mask` additive `[1, 1, Sa, S1+Sa]` or None.
+#[allow(clippy::too_many_arguments)]
 pub fn action_cached_layer(
     ablock: &DitBlock,
     action: &mut StreamState,
     k_video: &Tensor,
     v_video: &Tensor,
+    cross_kv: &(Tensor, Tensor),
     mask: Option<&Tensor>,
     ctx_mask: Option<&Tensor>,
     num_heads: usize,
@@ -186,7 +191,7 @@ pub fn action_cached_layer(
         &split_heads(&v, num_heads)?,
         mask,
     )?;
-    action.xs = ablock.post_attention(&action.xs, &merge_heads(&o)?, &ma, &action.ctx, ctx_mask)?;
+    action.xs = ablock.post_attention_kv(&action.xs, &merge_heads(&o)?, &ma, cross_kv, ctx_mask)?;
     Ok(())
 }
 
