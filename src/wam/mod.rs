@@ -185,3 +185,40 @@ pub trait WorldActionModel {
     /// the original codebase can load them back; the format follows the file extension.
     fn save_checkpoint(&self, path: &std::path::Path, step: i64) -> Result<()>;
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use candle_core::{DType, Device};
+
+    #[test]
+    fn extra_tokens_validation_names_the_problem() {
+        let dev = Device::Cpu;
+        let ok = ExtraActionTokens {
+            tokens: Tensor::zeros((1, 3, 8), DType::F32, &dev).unwrap(),
+            positions: vec![Some(0.5), None, Some(2.0)],
+        };
+        assert!(ok.validate(8, 4).is_ok());
+        assert_eq!(ok.len(), 3);
+        let e = ok.validate(16, 4).unwrap_err().to_string();
+        assert!(e.contains("width 8") && e.contains("width 16"), "{e}");
+        let bad_b = ExtraActionTokens {
+            tokens: Tensor::zeros((2, 3, 8), DType::F32, &dev).unwrap(),
+            positions: vec![None; 3],
+        };
+        assert!(bad_b
+            .validate(8, 4)
+            .unwrap_err()
+            .to_string()
+            .contains("batch 2"));
+        let bad_p = ExtraActionTokens {
+            tokens: Tensor::zeros((1, 3, 8), DType::F32, &dev).unwrap(),
+            positions: vec![None; 2],
+        };
+        assert!(bad_p
+            .validate(8, 4)
+            .unwrap_err()
+            .to_string()
+            .contains("2 positions"));
+    }
+}
