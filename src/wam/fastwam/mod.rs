@@ -98,6 +98,26 @@ pub struct FlowDraws {
     pub u_action: Vec<f32>,
 }
 
+/// The streams and masks entering the joint layers.
+struct Prepared {
+    vs: video_dit::VideoStream,
+    st_a: video_dit::StreamState,
+    mask: Option<Tensor>,
+    cm: Option<Tensor>,
+    k: usize,
+}
+
+/// Loss targets of one training step.
+#[derive(Debug, Clone)]
+struct LossTargets {
+    /// `[B, C, F, H, W]` ε − x0.
+    target_v: Tensor,
+    /// `[B, T, a]` ε′ − a0.
+    target_a: Tensor,
+    image_is_pad: Option<Tensor>,
+    action_is_pad: Option<Tensor>,
+}
+
 /// The training loss with its parts.
 #[derive(Debug, Clone)]
 pub struct LossOutput {
@@ -317,18 +337,14 @@ impl FastWam {
         ))
     }
 
-    /// One joint forward of both experts (`_predict_joint_noise`), optionally with extra
-    /// action-stream tokens and a trace of the fixture's intermediates.
-    ///
-    /// # Shapes
-    /// see [`MotInputs`] → [`MotOutput`]: `pred_video [B, C, F, H, W]`, `pred_action [B, T, a]`,
-    /// `extra_hidden [B, K, Da]`.
-    pub fn forward(
+    /// Everything before the joint layers: proprio token, both `pre_dit`s, the joint mask, the
+    /// context mask (and the pre-layer trace entries).
+    fn prepare(
         &self,
         inp: &MotInputs,
         extra: Option<&ExtraActionTokens>,
         mut trace: Option<&mut Trace>,
-    ) -> Result<MotOutput> {
+    ) -> Result<Prepared> {
         let b = inp.latents_video.dim(0)?;
         if let Some(e) = extra {
             e.validate(self.cfg.action_dit_config.hidden_dim, b)?;
@@ -336,8 +352,8 @@ impl FastWam {
         let (ctx, cmask) = self.append_proprio(&inp.context, &inp.context_mask, &inp.proprio)?;
         let lv = inp.latents_video.to_dtype(self.dtype)?;
         let la = inp.latents_action.to_dtype(self.dtype)?;
-        let mut vs = self.video.pre_dit(&lv, &inp.timestep_video, &ctx)?;
-        let mut st_a = self
+        let vs = self.video.pre_dit(&lv, &inp.timestep_video, &ctx)?;
+        let st_a = self
             .action
             .pre_dit(&la, &inp.timestep_action, &ctx, extra)?;
         let (f, h, w) = vs.grid;
@@ -390,6 +406,57 @@ impl FastWam {
                 jm.to_tensor(&self.device)?,
             );
         }
+        Ok(Prepared {
+            vs,
+            st_a,
+            mask,
+            cm,
+            k: extra.map(|e| e.len()).unwrap_or(0),
+        })
+    }
+
+    /// Heads after the last joint layer: video head + unpatchify, action head on the T action
+    /// outputs, the extra tokens' hidden states split off.
+    fn finish(
+        &self,
+        vs: &video_dit::VideoStream,
+        st_a: &video_dit::StreamState,
+        k: usize,
+    ) -> Result<MotOutput> {
+        let sa = st_a.xs.dim(1)?;
+        let pred_video = self.video.post_dit(&vs.state.xs, &vs.t, vs.grid)?;
+        let extra_hidden = if k > 0 {
+            Some(st_a.xs.narrow(1, 0, k)?)
+        } else {
+            None
+        };
+        let pred_action = self.action.post_dit(&st_a.xs.narrow(1, k, sa - k)?)?;
+        Ok(MotOutput {
+            pred_video,
+            pred_action,
+            extra_hidden,
+        })
+    }
+
+    /// One joint forward of both experts (`_predict_joint_noise`), optionally with extra
+    /// action-stream tokens and a trace of the fixture's intermediates.
+    ///
+    /// # Shapes
+    /// see [`MotInputs`] → [`MotOutput`]: `pred_video [B, C, F, H, W]`, `pred_action [B, T, a]`,
+    /// `extra_hidden [B, K, Da]`.
+    pub fn forward(
+        &self,
+        inp: &MotInputs,
+        extra: Option<&ExtraActionTokens>,
+        mut trace: Option<&mut Trace>,
+    ) -> Result<MotOutput> {
+        let Prepared {
+            mut vs,
+            mut st_a,
+            mask,
+            cm,
+            k,
+        } = self.prepare(inp, extra, trace.as_deref_mut())?;
         let nh = self.cfg.video_dit_config.num_heads;
         for (i, (vb, ab)) in self
             .video
@@ -422,20 +489,7 @@ impl FastWam {
                 t.insert(format!("intermediate.layer{i}.action_out"), st_a.xs.clone());
             }
         }
-        let pred_video = self.video.post_dit(&vs.state.xs, &vs.t, vs.grid)?;
-        let k = extra.map(|e| e.len()).unwrap_or(0);
-        let t_len = sa - k;
-        let extra_hidden = if k > 0 {
-            Some(st_a.xs.narrow(1, 0, k)?)
-        } else {
-            None
-        };
-        let pred_action = self.action.post_dit(&st_a.xs.narrow(1, k, t_len)?)?;
-        Ok(MotOutput {
-            pred_video,
-            pred_action,
-            extra_hidden,
-        })
+        self.finish(&vs, &st_a, k)
     }
 
     /// `FastWAM.training_loss` (§8) with explicit draws: noising with the shifted σ, clean first
@@ -447,11 +501,31 @@ impl FastWam {
         draws: &FlowDraws,
         extra: Option<&ExtraActionTokens>,
     ) -> Result<LossOutput> {
+        let (inp, tg) = self.prepare_training(batch, draws)?;
+        let out = self.forward(&inp, extra, None)?;
+        let (loss_video, loss_action) = self.stream_losses(&out, &inp, &tg)?;
+        let loss_total = (&loss_video + &loss_action)?;
+        Ok(LossOutput {
+            loss_total,
+            loss_video,
+            loss_action,
+            forward: out,
+            timestep_video: inp.timestep_video,
+            timestep_action: inp.timestep_action,
+        })
+    }
+
+    /// Noising (§7–§8): the forward inputs (noisy latents with a clean frame 0, noisy actions,
+    /// timesteps, proprio row 0) and the loss targets.
+    fn prepare_training(
+        &self,
+        batch: &FastWamBatch,
+        draws: &FlowDraws,
+    ) -> Result<(MotInputs, LossTargets)> {
         let dt = self.dtype;
         let x0 = batch.clean_latents.to_dtype(dt)?;
         let a0 = batch.action.to_dtype(dt)?;
         let (b, _c, f, _h, _w) = x0.dims5()?;
-        let (_, t_len, _) = a0.dims3()?;
         if f < 2 {
             return Err(WamError::Input(format!(
                 "training needs ≥ 2 latent frames, got {f}"
@@ -505,7 +579,28 @@ impl FastWam {
             context_mask: batch.context_mask.clone(),
             proprio,
         };
-        let out = self.forward(&inp, extra, None)?;
+        Ok((
+            inp,
+            LossTargets {
+                target_v,
+                target_a,
+                image_is_pad: batch.image_is_pad.clone(),
+                action_is_pad: batch.action_is_pad.clone(),
+            },
+        ))
+    }
+
+    /// `(λ_v·L_video, λ_a·L_action)` from the predictions (§8).
+    fn stream_losses(
+        &self,
+        out: &MotOutput,
+        inp: &MotInputs,
+        tg: &LossTargets,
+    ) -> Result<(Tensor, Tensor)> {
+        let (b, _c, f, _h, _w) = tg.target_v.dims5()?;
+        let (_, t_len, _) = tg.target_a.dims3()?;
+        let (target_v, target_a) = (&tg.target_v, &tg.target_a);
+        let (tv, ta) = (&inp.timestep_video, &inp.timestep_action);
         // video: per-frame MSE over frames 1..F-1, masked mean over valid frames
         let dv = (out.pred_video.narrow(2, 1, f - 1)? - target_v.narrow(2, 1, f - 1)?)?
             .to_dtype(DType::F32)?
@@ -516,7 +611,7 @@ impl FastWam {
             .mean_keepdim(1)?
             .reshape((b, f - 1))?; // [B, F-1]
         let tdf = self.cfg.temporal_downsample_factor;
-        let vvalid: Vec<f32> = match &batch.image_is_pad {
+        let vvalid: Vec<f32> = match &tg.image_is_pad {
             Some(p) => {
                 let p = p.to_dtype(DType::U8)?.to_vec2::<u8>()?;
                 let mut v = Vec::with_capacity(b * (f - 1));
@@ -534,7 +629,7 @@ impl FastWam {
         let lv = masked_mean(&e, &vvalid, b, f - 1, &self.device)?; // [B]
         let da = (out.pred_action.to_dtype(DType::F32)? - target_a.to_dtype(DType::F32)?)?.sqr()?;
         let ea_ = da.mean_keepdim(2)?.reshape((b, t_len))?; // [B, T]
-        let avalid: Vec<f32> = match &batch.action_is_pad {
+        let avalid: Vec<f32> = match &tg.action_is_pad {
             Some(p) => p
                 .to_dtype(DType::U8)?
                 .flatten_all()?
@@ -558,15 +653,7 @@ impl FastWam {
         let s = &self.cfg.schedulers_and_loss;
         let loss_video = ((lv * wv)?.mean_all()? * s.loss_lambda_video as f64)?;
         let loss_action = ((la * wa)?.mean_all()? * s.loss_lambda_action as f64)?;
-        let loss_total = (&loss_video + &loss_action)?;
-        Ok(LossOutput {
-            loss_total,
-            loss_video,
-            loss_action,
-            forward: out,
-            timestep_video: tv,
-            timestep_action: ta,
-        })
+        Ok((loss_video, loss_action))
     }
 
     /// `prefill_video_cache`: the video expert alone over the first frame at timestep 0; per layer
