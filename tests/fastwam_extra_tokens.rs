@@ -225,3 +225,90 @@ fn extra_tokens_leave_video_unchanged_and_change_actions() {
         .to_string();
     assert!(err.contains("width 5"), "{err}");
 }
+
+#[test]
+fn checkpointed_step_gives_the_plain_gradients() {
+    let dir = Path::new(concat!(
+        env!("CARGO_MANIFEST_DIR"),
+        "/tests/fixtures/fastwam"
+    ));
+    let fx = FixtureCase::load(dir, "robust_training_loss").unwrap();
+    let model = fx.load_model_checked();
+    let queries = Var::from_tensor(fx.get("robust_wam.queries").unwrap()).unwrap();
+    let gw = Var::from_tensor(fx.get("robust_wam.align_head.weight").unwrap()).unwrap();
+    let gb = Var::from_tensor(fx.get("robust_wam.align_head.bias").unwrap()).unwrap();
+    let z = fx.get("input.targets").unwrap().clone();
+    let extra = ExtraActionTokens {
+        tokens: queries.as_tensor().unsqueeze(0).unwrap(),
+        positions: vec![
+            Some(1.0),
+            Some(1.0),
+            Some(3.0),
+            Some(3.0),
+            Some(5.0),
+            Some(5.0),
+            Some(7.0),
+            Some(7.0),
+        ],
+    };
+    let align = |h: &Tensor| -> candle_core::Result<Tensor> {
+        let pred = h
+            .broadcast_matmul(&gw.as_tensor().t()?)?
+            .broadcast_add(gb.as_tensor())?;
+        let dot = (&pred * &z)?.sum(D::Minus1)?;
+        let np = pred.sqr()?.sum(D::Minus1)?.sqrt()?.maximum(1e-8)?;
+        let nz = z.sqr()?.sum(D::Minus1)?.sqrt()?.maximum(1e-8)?;
+        let cos = (dot / (np * nz)?)?;
+        (cos.ones_like()? - cos)?.mean_all()? * 0.1
+    };
+    let (batch, draws) = fx.training_inputs().unwrap();
+    // plain
+    let out = model
+        .training_forward(&batch, &draws, Some(&extra))
+        .unwrap();
+    let total = (&out.loss + align(out.extra_hidden.as_ref().unwrap()).unwrap()).unwrap();
+    let g_plain = total.backward().unwrap();
+    // checkpointed
+    let step = model
+        .training_step_checkpointed(
+            &batch,
+            &draws,
+            Some(&extra),
+            &[queries.clone(), gw.clone(), gb.clone()],
+            Some(&align),
+        )
+        .unwrap();
+    let r = compare("loss_total", &step.loss_total, &total, 1e-6).unwrap();
+    assert!(r.pass, "loss {r:?}");
+    assert!(
+        compare(
+            "reference loss",
+            &step.loss_total,
+            fx.get("output.loss_total").unwrap(),
+            TOL
+        )
+        .unwrap()
+        .pass
+    );
+    let mut all: Vec<(String, Var)> = model.trainable_vars();
+    all.push(("robust_wam.queries".into(), queries.clone()));
+    all.push(("robust_wam.align_head.weight".into(), gw.clone()));
+    all.push(("robust_wam.align_head.bias".into(), gb.clone()));
+    let mut worst = 0f64;
+    for (k, v) in &all {
+        let a = step
+            .grads
+            .get(v.as_tensor())
+            .unwrap_or_else(|| panic!("{k}: no checkpointed grad"));
+        let b = g_plain.get(v.as_tensor()).unwrap();
+        let c = compare(k, a, b, 1e-6).unwrap();
+        worst = worst.max(c.max_abs);
+        assert!(c.pass, "{k}: {c:?}");
+        let want = fx.get(&format!("grad.{k}")).unwrap();
+        assert!(compare(k, a, want, TOL).unwrap().pass, "{k} vs reference");
+    }
+    eprintln!(
+        "checkpointed vs plain: {} grads, worst abs {worst:.3e}",
+        all.len()
+    );
+}

@@ -220,3 +220,83 @@ fn bf16_model_tracks_f32_on_the_fixture_weights() {
         assert_eq!(gk.dtype(), DType::BF16);
     }
 }
+
+#[test]
+fn training_step_with_checkpointing_config_matches_plain() {
+    let plain_cfg = cfg_with_head_dim(48);
+    let mut ck_cfg = plain_cfg.clone();
+    ck_cfg.video_dit_config.use_gradient_checkpointing = true;
+    let plain = FastWam::random(&plain_cfg, 5, &Device::Cpu, DType::F32).unwrap();
+    let ck = FastWam::random(&ck_cfg, 5, &Device::Cpu, DType::F32).unwrap();
+    assert!(ck.gradient_checkpointing() && !plain.gradient_checkpointing());
+    let dev = Device::Cpu;
+    let batch = FastWamBatch {
+        clean_latents: randn(1, &[2, 48, 3, 4, 6]),
+        action: randn(2, &[2, 8, 7]),
+        context: randn(3, &[2, 5, 32]),
+        context_mask: Tensor::ones((2, 5), DType::U8, &dev).unwrap(),
+        proprio: randn(4, &[2, 8, 8]),
+        image_is_pad: None,
+        action_is_pad: Some(Tensor::new(&[[0u8, 0, 0, 0, 0, 0, 1, 1], [0; 8]], &dev).unwrap()),
+    };
+    let draws = plain
+        .draw(&batch, &mut rand::rngs::StdRng::seed_from_u64(9))
+        .unwrap();
+    let q = candle_core::Var::from_tensor(&randn(6, &[1, 2, 32])).unwrap();
+    let extra = ExtraActionTokens {
+        tokens: q.as_tensor().clone(),
+        positions: vec![Some(3.0), None],
+    };
+    let el = |h: &Tensor| h.sqr()?.mean_all();
+    let a = plain
+        .training_step(
+            &batch,
+            &draws,
+            Some(&extra),
+            std::slice::from_ref(&q),
+            Some(&el),
+        )
+        .unwrap();
+    let b = ck
+        .training_step(
+            &batch,
+            &draws,
+            Some(&extra),
+            std::slice::from_ref(&q),
+            Some(&el),
+        )
+        .unwrap();
+    assert!(max_abs(&a.loss, &b.loss) < 1e-6);
+    let mut pairs: Vec<(Tensor, Tensor)> = plain
+        .trainable_vars()
+        .into_iter()
+        .zip(ck.trainable_vars())
+        .map(|((ka, va), (kb, vb))| {
+            assert_eq!(ka, kb);
+            (
+                a.grads.get(va.as_tensor()).unwrap().clone(),
+                b.grads.get(vb.as_tensor()).unwrap().clone(),
+            )
+        })
+        .collect();
+    pairs.push((
+        a.grads.get(q.as_tensor()).unwrap().clone(),
+        b.grads.get(q.as_tensor()).unwrap().clone(),
+    ));
+    for (ga, gb) in pairs {
+        let scale = ga
+            .abs()
+            .unwrap()
+            .flatten_all()
+            .unwrap()
+            .max(0)
+            .unwrap()
+            .to_scalar::<f32>()
+            .unwrap()
+            .max(1e-6);
+        assert!(
+            max_abs(&ga, &gb) / scale < 1e-4,
+            "checkpointed grad differs"
+        );
+    }
+}

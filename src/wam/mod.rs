@@ -17,6 +17,7 @@
 pub mod fastwam;
 pub mod flow_matching;
 
+use candle_core::backprop::GradStore;
 use candle_core::{Tensor, Var};
 use rand::rngs::StdRng;
 
@@ -145,6 +146,65 @@ impl TrainOutput {
     }
 }
 
+/// An extra loss on the extra tokens' last-block outputs `[B, K, d]` → scalar (already
+/// λ-weighted), e.g. the Robust-WAM alignment loss.
+pub type ExtraLoss<'a> = &'a dyn Fn(&Tensor) -> candle_core::Result<Tensor>;
+
+/// What a full training step (forward + backward) returns.
+#[derive(Debug)]
+pub struct StepOutput {
+    /// Scalar total loss (stream losses + extra loss), detached.
+    pub loss: Tensor,
+    /// The per-stream losses, λ-weighted, detached.
+    pub streams: Vec<StreamLoss>,
+    /// The extra loss, detached, when one was given.
+    pub extra_loss: Option<Tensor>,
+    /// `[B, L, a]`, detached.
+    pub pred_action: Tensor,
+    /// Gradients for every [`WorldActionModel::trainable_vars`] entry and every extra var.
+    pub grads: GradStore,
+}
+
+/// The plain training step: [`WorldActionModel::training_forward`], add `extra_loss` on the
+/// extra tokens' outputs, one `backward()`.
+pub fn plain_training_step<M: WorldActionModel + ?Sized>(
+    model: &M,
+    batch: &M::Batch,
+    draws: &M::Draws,
+    extra: Option<&ExtraActionTokens>,
+    extra_loss: Option<ExtraLoss>,
+) -> Result<StepOutput> {
+    let out = model.training_forward(batch, draws, extra)?;
+    let extra_l = match (extra_loss, &out.extra_hidden) {
+        (Some(f), Some(h)) => Some(f(h)?),
+        (Some(_), None) => {
+            return Err(WamError::Input(
+                "an extra loss was given but no extra action tokens".into(),
+            ))
+        }
+        _ => None,
+    };
+    let total = match &extra_l {
+        Some(e) => (&out.loss + e)?,
+        None => out.loss.clone(),
+    };
+    let grads = total.backward()?;
+    Ok(StepOutput {
+        loss: total.detach(),
+        streams: out
+            .streams
+            .iter()
+            .map(|s| StreamLoss {
+                name: s.name,
+                value: s.value.detach(),
+            })
+            .collect(),
+        extra_loss: extra_l.map(|e| e.detach()),
+        pred_action: out.pred_action.detach(),
+        grads,
+    })
+}
+
 /// A WAM family, as the Robust-WAM stage and the trainer see it.
 pub trait WorldActionModel {
     /// A training batch (family-specific inputs: latents, actions, context, pad flags, …).
@@ -171,6 +231,21 @@ pub trait WorldActionModel {
         draws: &Self::Draws,
         extra: Option<&ExtraActionTokens>,
     ) -> Result<TrainOutput>;
+    /// A full training step: forward, `extra_loss` on the extra tokens' outputs, backward.
+    /// `extra_vars` are tensors outside the model that need gradients (queries, heads). The
+    /// default is [`plain_training_step`]; a family may recompute activations here (gradient
+    /// checkpointing) and must then return the same gradients.
+    fn training_step(
+        &self,
+        batch: &Self::Batch,
+        draws: &Self::Draws,
+        extra: Option<&ExtraActionTokens>,
+        extra_vars: &[Var],
+        extra_loss: Option<ExtraLoss>,
+    ) -> Result<StepOutput> {
+        let _ = extra_vars;
+        plain_training_step(self, batch, draws, extra, extra_loss)
+    }
     /// Sample an action chunk `[B, L, a]` from `noise [B, L, a]` with `steps` solver steps.
     fn sample_actions(
         &self,

@@ -89,7 +89,7 @@ pub struct VideoDitConfig {
     /// Must be true.
     #[serde(default = "default_true")]
     pub fuse_vae_embedding_in_latents: bool,
-    /// Recompute activations in backward (not yet supported; must be false).
+    /// Recompute the joint layers' activations in the backward (`training_step`).
     #[serde(default)]
     pub use_gradient_checkpointing: bool,
     /// Video→video mask.
@@ -129,7 +129,7 @@ pub struct ActionDitConfig {
     /// Norm epsilon.
     #[serde(default = "default_eps")]
     pub eps: f64,
-    /// Must be false.
+    /// Recompute the joint layers' activations in the backward (either flag turns it on).
     #[serde(default)]
     pub use_gradient_checkpointing: bool,
 }
@@ -311,11 +311,6 @@ impl FastWamConfig {
             return bad(
                 "video_dit_config.action_conditioned: true is not supported (uncond FastWAM only)"
                     .into(),
-            );
-        }
-        if v.use_gradient_checkpointing || a.use_gradient_checkpointing {
-            return bad(
-                "use_gradient_checkpointing: true is not supported yet; set it to false".into(),
             );
         }
         if v.patch_size != [1, 2, 2] {

@@ -11,6 +11,7 @@
 pub mod action_dit;
 pub mod block;
 pub mod checkpoint;
+pub mod checkpointing;
 pub mod config;
 pub mod fixture;
 pub mod mot;
@@ -278,6 +279,12 @@ impl FastWam {
         &self.cfg
     }
 
+    /// True when either expert's config asks for gradient checkpointing.
+    pub fn gradient_checkpointing(&self) -> bool {
+        self.cfg.video_dit_config.use_gradient_checkpointing
+            || self.cfg.action_dit_config.use_gradient_checkpointing
+    }
+
     /// The device.
     pub fn device(&self) -> &Device {
         &self.device
@@ -343,7 +350,7 @@ impl FastWam {
         &self,
         inp: &MotInputs,
         extra: Option<&ExtraActionTokens>,
-        mut trace: Option<&mut Trace>,
+        trace: Option<&mut Trace>,
     ) -> Result<Prepared> {
         let b = inp.latents_video.dim(0)?;
         if let Some(e) = extra {
@@ -371,7 +378,7 @@ impl FastWam {
             Some(jm.additive(self.dtype, &self.device)?)
         };
         let cm = self.ctx_additive(&cmask)?;
-        if let Some(t) = trace.as_deref_mut() {
+        if let Some(t) = trace {
             t.insert("intermediate.context_with_proprio".into(), ctx.clone());
             t.insert(
                 "intermediate.context_mask_with_proprio".into(),
@@ -901,6 +908,37 @@ impl WorldActionModel for FastWam {
             ],
             extra_hidden: o.forward.extra_hidden,
             pred_action: o.forward.pred_action,
+        })
+    }
+    /// With `use_gradient_checkpointing: true` (video or action config) this recomputes the
+    /// joint layers in the backward ([`FastWam::training_step_checkpointed`]).
+    fn training_step(
+        &self,
+        batch: &FastWamBatch,
+        draws: &FlowDraws,
+        extra: Option<&ExtraActionTokens>,
+        extra_vars: &[Var],
+        extra_loss: Option<crate::wam::ExtraLoss>,
+    ) -> Result<crate::wam::StepOutput> {
+        if !self.gradient_checkpointing() {
+            return crate::wam::plain_training_step(self, batch, draws, extra, extra_loss);
+        }
+        let s = self.training_step_checkpointed(batch, draws, extra, extra_vars, extra_loss)?;
+        Ok(crate::wam::StepOutput {
+            loss: s.loss_total,
+            streams: vec![
+                StreamLoss {
+                    name: "video",
+                    value: s.loss_video,
+                },
+                StreamLoss {
+                    name: "action",
+                    value: s.loss_action,
+                },
+            ],
+            extra_loss: s.extra_loss,
+            pred_action: s.pred_action,
+            grads: s.grads,
         })
     }
     fn sample_actions(
