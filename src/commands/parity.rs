@@ -8,7 +8,7 @@ use std::path::PathBuf;
 use anyhow::Context;
 use clap::Args;
 
-use crate::wam::fastwam::fixture::{run_case, CASES};
+use crate::wam::fastwam::fixture::{run_case, Comparison, CASES};
 
 /// Arguments of `robust-wam parity`.
 #[derive(Debug, Args)]
@@ -43,71 +43,30 @@ pub fn run(args: ParityArgs) -> anyhow::Result<()> {
             "  {:<52} {:>8} {:>11} {:>11}  ok",
             "tensor", "numel", "max_abs", "max_rel"
         );
-        let (grads, rest): (Vec<_>, Vec<_>) = res.iter().partition(|c| c.name.starts_with("grad."));
-        for c in &rest {
-            if args.verbose || c.name.starts_with("output.") || !c.pass {
-                println!(
-                    "  {:<52} {:>8} {:>11.3e} {:>11.3e}  {}",
-                    c.name,
-                    c.numel,
-                    c.max_abs,
-                    c.max_rel,
-                    if c.pass { "yes" } else { "NO" }
-                );
-            }
+        let (outputs, rest): (Vec<&Comparison>, Vec<&Comparison>) =
+            res.iter().partition(|c| c.name.starts_with("output."));
+        let (grads, inter): (Vec<&Comparison>, Vec<&Comparison>) =
+            rest.into_iter().partition(|c| c.name.starts_with("grad."));
+        for c in &outputs {
+            print_row(&c.name, &c.numel.to_string(), c.max_abs, c.max_rel, c.pass);
         }
-        let shown_inter = rest
-            .iter()
-            .filter(|c| !c.name.starts_with("output."))
-            .count();
-        if !args.verbose && shown_inter > 0 {
-            let worst = rest
-                .iter()
-                .filter(|c| !c.name.starts_with("output."))
-                .map(|c| (c.max_abs, c.max_rel))
-                .fold((0f64, 0f64), |a, b| (a.0.max(b.0), a.1.max(b.1)));
-            println!(
-                "  {:<52} {:>8} {:>11.3e} {:>11.3e}  {}",
-                format!("intermediate.* ({shown_inter} tensors, worst)"),
-                "",
-                worst.0,
-                worst.1,
-                if rest.iter().all(|c| c.pass) {
-                    "yes"
-                } else {
-                    "NO"
-                }
-            );
-        }
-        if !grads.is_empty() {
-            for c in &grads {
-                if args.verbose || !c.pass {
-                    println!(
-                        "  {:<52} {:>8} {:>11.3e} {:>11.3e}  {}",
-                        c.name,
-                        c.numel,
-                        c.max_abs,
-                        c.max_rel,
-                        if c.pass { "yes" } else { "NO" }
-                    );
-                }
+        for (label, group) in [("intermediate.*", &inter), ("grad.*", &grads)] {
+            if group.is_empty() {
+                continue;
             }
-            let worst = grads
-                .iter()
-                .map(|c| (c.max_abs, c.max_rel))
-                .fold((0f64, 0f64), |a, b| (a.0.max(b.0), a.1.max(b.1)));
-            println!(
-                "  {:<52} {:>8} {:>11.3e} {:>11.3e}  {}",
-                format!("grad.* ({} tensors, worst)", grads.len()),
-                "",
-                worst.0,
-                worst.1,
-                if grads.iter().all(|c| c.pass) {
-                    "yes"
-                } else {
-                    "NO"
+            if args.verbose {
+                for c in group.iter() {
+                    print_row(&c.name, &c.numel.to_string(), c.max_abs, c.max_rel, c.pass);
                 }
-            );
+                continue;
+            }
+            for c in group.iter().filter(|c| !c.pass) {
+                print_row(&c.name, &c.numel.to_string(), c.max_abs, c.max_rel, c.pass);
+            }
+            let abs = group.iter().map(|c| c.max_abs).fold(0f64, f64::max);
+            let rel = group.iter().map(|c| c.max_rel).fold(0f64, f64::max);
+            let name = format!("{label} ({} tensors, worst)", group.len());
+            print_row(&name, "", abs, rel, group.iter().all(|c| c.pass));
         }
         let bad: Vec<String> = res
             .iter()
@@ -138,4 +97,11 @@ pub fn run(args: ParityArgs) -> anyhow::Result<()> {
         );
     }
     Ok(())
+}
+
+fn print_row(name: &str, numel: &str, max_abs: f64, max_rel: f64, ok: bool) {
+    println!(
+        "  {name:<52} {numel:>8} {max_abs:>11.3e} {max_rel:>11.3e}  {}",
+        if ok { "yes" } else { "NO" }
+    );
 }

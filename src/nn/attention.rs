@@ -62,3 +62,25 @@ pub fn scaled_dot_product_attention(
     let probs = candle_nn::ops::softmax(&scores, D::Minus1)?;
     probs.matmul(v)
 }
+
+/// Multi-head attention on packed heads: split `nh` heads, [`scaled_dot_product_attention`],
+/// merge.
+///
+/// # Shapes
+/// `q [B, Sq, nh·dh]`, `k, v [B, Sk, nh·dh]`, `mask` additive, broadcastable to
+/// `[B, nh, Sq, Sk]` → `[B, Sq, nh·dh]`.
+pub fn multi_head_attention(
+    q: &Tensor,
+    k: &Tensor,
+    v: &Tensor,
+    num_heads: usize,
+    mask: Option<&Tensor>,
+) -> Result<Tensor> {
+    let o = scaled_dot_product_attention(
+        &split_heads(q, num_heads)?,
+        &split_heads(k, num_heads)?,
+        &split_heads(v, num_heads)?,
+        mask,
+    )?;
+    merge_heads(&o)
+}

@@ -16,7 +16,9 @@ pub mod linear;
 pub mod norm;
 pub mod rope;
 
-pub use attention::{mask_to_additive, merge_heads, scaled_dot_product_attention, split_heads};
+pub use attention::{
+    mask_to_additive, merge_heads, multi_head_attention, scaled_dot_product_attention, split_heads,
+};
 pub use embed::sinusoidal_embedding;
 pub use linear::Linear;
 pub use norm::{layer_norm, rms_norm};

@@ -165,6 +165,20 @@ pub struct StepOutput {
     pub grads: GradStore,
 }
 
+/// `extra_loss(hidden)` when both are present; an extra loss without extra tokens is an error.
+pub fn apply_extra_loss(
+    extra_loss: Option<ExtraLoss>,
+    hidden: Option<&Tensor>,
+) -> Result<Option<Tensor>> {
+    match (extra_loss, hidden) {
+        (Some(f), Some(h)) => Ok(Some(f(h)?)),
+        (Some(_), None) => Err(WamError::Input(
+            "an extra loss was given but no extra action tokens".into(),
+        )),
+        _ => Ok(None),
+    }
+}
+
 /// The plain training step: [`WorldActionModel::training_forward`], add `extra_loss` on the
 /// extra tokens' outputs, one `backward()`.
 pub fn plain_training_step<M: WorldActionModel + ?Sized>(
@@ -175,15 +189,7 @@ pub fn plain_training_step<M: WorldActionModel + ?Sized>(
     extra_loss: Option<ExtraLoss>,
 ) -> Result<StepOutput> {
     let out = model.training_forward(batch, draws, extra)?;
-    let extra_l = match (extra_loss, &out.extra_hidden) {
-        (Some(f), Some(h)) => Some(f(h)?),
-        (Some(_), None) => {
-            return Err(WamError::Input(
-                "an extra loss was given but no extra action tokens".into(),
-            ))
-        }
-        _ => None,
-    };
+    let extra_l = apply_extra_loss(extra_loss, out.extra_hidden.as_ref())?;
     let total = match &extra_l {
         Some(e) => (&out.loss + e)?,
         None => out.loss.clone(),

@@ -8,10 +8,7 @@
 use candle_core::{Result, Tensor};
 use candle_nn::VarBuilder;
 
-use crate::nn::{
-    layer_norm, merge_heads, rms_norm, scaled_dot_product_attention, split_heads, Linear,
-    RopeFactors,
-};
+use crate::nn::{layer_norm, multi_head_attention, rms_norm, Linear, RopeFactors};
 
 /// adaLN parameters for consecutive token groups: group `g` covers `len_g` tokens and carries
 /// `[B, n, D]` rows (n = 6 for blocks, 2 for the video head). The video stream has two groups
@@ -231,13 +228,8 @@ impl DitBlock {
         let xn = layer_norm(&xs, Some(&self.norm3_w), Some(&self.norm3_b), self.eps)?;
         let q = rms_norm(&c.q.forward(&xn)?, Some(&c.norm_q), self.eps)?;
         let (k, v) = cross_kv;
-        let o = scaled_dot_product_attention(
-            &split_heads(&q, self.num_heads)?,
-            &split_heads(k, self.num_heads)?,
-            &split_heads(v, self.num_heads)?,
-            ctx_mask,
-        )?; // [B, nh, S, dh]
-        let xs = (xs + c.o.forward(&merge_heads(&o)?)?)?;
+        let o = multi_head_attention(&q, k, v, self.num_heads, ctx_mask)?; // [B, S, A]
+        let xs = (xs + c.o.forward(&o)?)?;
         // FFN
         let h = m.modulate(&layer_norm(&xs, None, None, self.eps)?, 3, 4)?;
         let h = self.ffn2.forward(&self.ffn0.forward(&h)?.gelu()?)?;

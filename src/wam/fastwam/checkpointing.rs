@@ -14,7 +14,7 @@ use candle_core::backprop::GradStore;
 use candle_core::{Tensor, Var};
 
 use super::{mot, FastWam, FastWamBatch, FlowDraws};
-use crate::wam::{ExtraActionTokens, ExtraLoss, Result, WamError};
+use crate::wam::{apply_extra_loss, ExtraActionTokens, ExtraLoss, Result};
 
 /// One checkpointed training step.
 #[derive(Debug)]
@@ -105,15 +105,7 @@ impl FastWam {
         let out = self.finish(&vs_last, &a_last, p.k)?;
         let (loss_video, loss_action) = self.stream_losses(&out, &inp, &tg)?;
         let mut loss_total = (&loss_video + &loss_action)?;
-        let extra_l = match (extra_loss, &out.extra_hidden) {
-            (Some(f), Some(h)) => Some(f(h)?),
-            (Some(_), None) => {
-                return Err(WamError::Input(
-                    "an extra loss was given but no extra action tokens".into(),
-                ))
-            }
-            _ => None,
-        };
+        let extra_l = apply_extra_loss(extra_loss, out.extra_hidden.as_ref())?;
         if let Some(e) = &extra_l {
             loss_total = (&loss_total + e)?;
         }

@@ -9,7 +9,7 @@ use candle_core::{DType, Device, Result, Tensor};
 use super::block::DitBlock;
 use super::config::{ActionVideoVisibility, VideoMaskMode};
 use super::video_dit::StreamState;
-use crate::nn::{mask_to_additive, merge_heads, scaled_dot_product_attention, split_heads};
+use crate::nn::{mask_to_additive, multi_head_attention};
 
 /// A boolean "may attend" mask over the joint sequence `[video (Sv) ; action stream (Sa)]`,
 /// rows = queries, columns = keys.
@@ -116,13 +116,7 @@ pub fn joint_layer(
     let q = Tensor::cat(&[&qv.q, &qa.q], 1)?; // [B, N, A]
     let k = Tensor::cat(&[&qv.k, &qa.k], 1)?;
     let v = Tensor::cat(&[&qv.v, &qa.v], 1)?;
-    let o = scaled_dot_product_attention(
-        &split_heads(&q, num_heads)?,
-        &split_heads(&k, num_heads)?,
-        &split_heads(&v, num_heads)?,
-        mask,
-    )?;
-    let o = merge_heads(&o)?; // [B, N, A]
+    let o = multi_head_attention(&q, &k, &v, num_heads, mask)?; // [B, N, A]
     let ov = o.narrow(1, 0, sv)?;
     let oa = o.narrow(1, sv, sa)?;
     video.xs = vblock.post_attention(&video.xs, &ov, &mv, &video.ctx, ctx_mask)?;
@@ -146,13 +140,8 @@ pub fn video_only_layer(
 ) -> Result<(Tensor, Tensor)> {
     let mv = vblock.modulation(&video.t_mod)?;
     let qv = vblock.qkv(&video.xs, &mv, &video.rope)?;
-    let o = scaled_dot_product_attention(
-        &split_heads(&qv.q, num_heads)?,
-        &split_heads(&qv.k, num_heads)?,
-        &split_heads(&qv.v, num_heads)?,
-        mask,
-    )?;
-    video.xs = vblock.post_attention(&video.xs, &merge_heads(&o)?, &mv, &video.ctx, ctx_mask)?;
+    let o = multi_head_attention(&qv.q, &qv.k, &qv.v, num_heads, mask)?; // [B, Sv, A]
+    video.xs = vblock.post_attention(&video.xs, &o, &mv, &video.ctx, ctx_mask)?;
     Ok((qv.k, qv.v))
 }
 
@@ -185,13 +174,8 @@ pub fn action_cached_layer(
     let vv = v_video.broadcast_as((b, s1, a))?;
     let k = Tensor::cat(&[&kv, &qa.k], 1)?;
     let v = Tensor::cat(&[&vv, &qa.v], 1)?;
-    let o = scaled_dot_product_attention(
-        &split_heads(&qa.q, num_heads)?,
-        &split_heads(&k, num_heads)?,
-        &split_heads(&v, num_heads)?,
-        mask,
-    )?;
-    action.xs = ablock.post_attention_kv(&action.xs, &merge_heads(&o)?, &ma, cross_kv, ctx_mask)?;
+    let o = multi_head_attention(&qa.q, &k, &v, num_heads, mask)?; // [B, Sa, A]
+    action.xs = ablock.post_attention_kv(&action.xs, &o, &ma, cross_kv, ctx_mask)?;
     Ok(())
 }
 
