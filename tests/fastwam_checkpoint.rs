@@ -278,3 +278,15 @@ fn wan22_base_dit_shards_load_under_the_video_prefix() {
         "{err}"
     );
 }
+
+#[test]
+fn pt_reader_honours_storage_offsets_of_shared_storages() {
+    // offset_views.pt (made by tests/fixtures/fastwam/make_offset_pt.py): two views into one
+    // float32 storage of 10 values (i·0.5 − 1), at storage offsets 0 and 6
+    let ck = read_checkpoint(&fx("offset_views.pt")).unwrap();
+    assert_eq!(ck.step, Some(5));
+    let a = ck.tensors["mot.a.weight"].to_vec2::<f32>().unwrap();
+    let b = ck.tensors["mot.b.bias"].to_vec1::<f32>().unwrap();
+    assert_eq!(a, vec![vec![-1.0, -0.5, 0.0], vec![0.5, 1.0, 1.5]]);
+    assert_eq!(b, vec![2.0, 2.5, 3.0, 3.5]);
+}

@@ -9,7 +9,7 @@ use std::collections::{BTreeMap, HashMap};
 use std::io::Read;
 use std::path::Path;
 
-use candle_core::pickle::{Object, PthTensors, Stack};
+use candle_core::pickle::{read_pth_tensor_info, Object, Stack, TensorInfo};
 use candle_core::{Device, Tensor};
 
 use crate::wam::{Result, WamError};
@@ -104,17 +104,20 @@ pub fn read_payload(path: &Path) -> Result<Checkpoint> {
             ));
         }
     }
+    let file = std::fs::File::open(path).map_err(|source| WamError::Io {
+        path: path.display().to_string(),
+        source,
+    })?;
+    let mut zip = zip::ZipArchive::new(std::io::BufReader::new(file))
+        .map_err(|e| ck_err(path, format!("not a torch zip archive: {e}")))?;
     let mut tensors = HashMap::new();
     for (key, prefix) in [("mot", "mot."), ("proprio_encoder", "proprio_encoder.")] {
-        let pth = PthTensors::new(path, Some(key)).map_err(|e| ck_err(path, e.to_string()))?;
-        let mut names: Vec<String> = pth.tensor_infos().keys().cloned().collect();
-        names.sort();
-        for name in names {
-            let t = pth
-                .get(&name)
-                .map_err(|e| ck_err(path, format!("{key}.{name}: {e}")))?
-                .ok_or_else(|| ck_err(path, format!("{key}.{name}: unreadable")))?;
-            tensors.insert(format!("{prefix}{name}"), t);
+        let infos = read_pth_tensor_info(path, false, Some(key))
+            .map_err(|e| ck_err(path, format!("{key}: {e}")))?;
+        for info in infos {
+            let t = read_storage_tensor(&mut zip, &info)
+                .map_err(|e| ck_err(path, format!("{key}.{}: {e}", info.name)))?;
+            tensors.insert(format!("{prefix}{}", info.name), t);
         }
     }
     Ok(Checkpoint {
@@ -122,6 +125,43 @@ pub fn read_payload(path: &Path) -> Result<Checkpoint> {
         step,
         torch_dtype,
     })
+}
+
+/// One tensor from its storage record, honouring the storage offset and rejecting non-contiguous
+/// layouts. All tensors come from one open archive. (candle's `TensorInfo` layout carries the
+/// storage offset already converted to bytes.)
+fn read_storage_tensor<R: std::io::Read + std::io::Seek>(
+    zip: &mut zip::ZipArchive<R>,
+    info: &TensorInfo,
+) -> std::result::Result<Tensor, String> {
+    if !info.layout.is_contiguous() {
+        return Err(format!(
+            "non-contiguous layout {:?} is not supported",
+            info.layout
+        ));
+    }
+    let mut buf = vec![];
+    zip.by_name(&info.path)
+        .map_err(|e| format!("storage {}: {e}", info.path))?
+        .read_to_end(&mut buf)
+        .map_err(|e| format!("storage {}: {e}", info.path))?;
+    let es = info.dtype.size_in_bytes();
+    let start = info.layout.start_offset();
+    let end = start + info.layout.shape().elem_count() * es;
+    if end > buf.len() {
+        return Err(format!(
+            "storage {} has {} bytes, the tensor needs bytes {start}..{end}",
+            info.path,
+            buf.len()
+        ));
+    }
+    Tensor::from_raw_buffer(
+        &buf[start..end],
+        info.dtype,
+        info.layout.dims(),
+        &Device::Cpu,
+    )
+    .map_err(|e| e.to_string())
 }
 
 /// `(step, torch_dtype, top-level keys)` from the payload's `data.pkl`.
