@@ -1,5 +1,7 @@
 //! One module per `robust-wam` subcommand; [`Cli`] is the clap entry point.
 
+pub mod parity;
+
 use clap::{Parser, Subcommand};
 
 pub mod extract_targets;
@@ -20,6 +22,8 @@ enum Command {
     Finetune,
     /// Write a pruned inference checkpoint without teacher or alignment head (not yet built).
     Export,
+    /// Compare our model against a reference fixture case; exits non-zero above the tolerance.
+    Parity(parity::ParityArgs),
 }
 
 impl Cli {
@@ -33,6 +37,7 @@ impl Cli {
             Command::Export => anyhow::bail!(
                 "`export` is not yet built: it lands with the Robust-WAM post-training issue"
             ),
+            Command::Parity(args) => parity::run(args),
         }
     }
 }
