@@ -6,6 +6,7 @@
 //! - [`teacher`]: the frozen DINOv3 ViT teacher and its exact preprocessing.
 //! - [`data`]: the LeRobot dataset reader (v2.1 / v3.0 metadata, parquet, images, video).
 //! - [`targets`]: the on-disk format of extracted teacher targets (shards + manifest).
+//! - [`text`]: FastWAM's umT5 text encoder, its tokenizer wrapper and text-embedding caches.
 //! - [`commands`]: one module per `robust-wam` subcommand.
 //! - [`util`]: small shared helpers (atomic writes, hashing, progress).
 
@@ -14,4 +15,5 @@ pub mod data;
 pub mod hub;
 pub mod targets;
 pub mod teacher;
+pub mod text;
 pub mod util;

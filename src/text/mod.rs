@@ -1,0 +1,111 @@
+//! FastWAM's text encoder: umT5-XXL (`google/umt5-xxl` encoder, Wan's
+//! `models_t5_umt5-xxl-enc-bf16` checkpoint) in candle, its tokenizer wrapper, and the
+//! text-embedding cache files of FastWAM's `scripts/precompute_text_embeds.py`.
+//!
+//! Paper: Xue et al., "mT5" / Chung et al., "UniMax" (umT5); the port follows Wan2.2's
+//! `wan/modules/t5.py` as vendored by FastWAM (`wan_video_text_encoder.py`).
+//!
+//! - [`config`]: hyper-parameters ([`Umt5Config::xxl`], [`Umt5Config::tiny`]).
+//! - [`encoder`]: the blocks, key names spelled as in Wan's checkpoint.
+//! - [`weights`]: strict loading of Wan or transformers key names (`.safetensors`, `.pth`).
+//! - [`tokenizer`], [`clean`]: FastWAM's prompt template, text cleaning, truncation, padding.
+//! - [`cache`], [`torch_zip`]: the reference's cache files (`torch.save` zip) and a safetensors
+//!   twin.
+
+pub mod cache;
+pub mod clean;
+pub mod config;
+pub mod encoder;
+mod html_entities;
+pub mod tokenizer;
+pub mod torch_zip;
+pub mod weights;
+
+use std::path::PathBuf;
+
+pub use cache::{
+    cache_file_name, cache_paths, enc_id_from_model_id, read_cache_pt, read_cache_safetensors,
+    safetensors_name, write_cache_pt, write_cache_safetensors, TextEmbedding, FASTWAM_ENC_ID,
+};
+pub use clean::clean_whitespace;
+pub use config::Umt5Config;
+pub use encoder::{relative_position_bucket, zero_padded_rows, Umt5Encoder};
+pub use tokenizer::{
+    fastwam_prompt, TokenizedBatch, Umt5Tokenizer, CONTEXT_LEN, FASTWAM_PROMPT_TEMPLATE,
+};
+pub use weights::{expected_tensors, hf_to_wan, wan_to_hf, KeyLayout, Umt5Weights, WeightFormat};
+
+/// Errors of the text encoder, its tokenizer and its cache files.
+#[derive(Debug, thiserror::Error)]
+pub enum TextError {
+    /// A config file or value is wrong.
+    #[error("umT5 config {origin}: {msg}")]
+    Config {
+        /// File or source of the config.
+        origin: String,
+        /// What is wrong.
+        msg: String,
+    },
+    /// A file or folder is missing.
+    #[error("{what} not found at {path}: {hint}")]
+    NotFound {
+        /// What was looked for.
+        what: String,
+        /// Where.
+        path: PathBuf,
+        /// How to fix it.
+        hint: String,
+    },
+    /// A weights file cannot be read or built from.
+    #[error("text-encoder weights {path}: {msg}")]
+    Weights {
+        /// The file.
+        path: PathBuf,
+        /// What is wrong.
+        msg: String,
+    },
+    /// Tensors missing, unexpected or mis-shaped against the config.
+    #[error(
+        "text-encoder weights {files} ({layout} key names) do not match the umT5 config:\n  missing: {}\n  unexpected: {}\n  mis-shaped: {}",
+        list(missing), list(unexpected), list(misshaped)
+    )]
+    KeyMismatch {
+        /// The weight files.
+        files: String,
+        /// Which key layout they were read as.
+        layout: String,
+        /// Tensors the encoder needs that the files lack.
+        missing: Vec<String>,
+        /// Tensors the files hold that the encoder does not use.
+        unexpected: Vec<String>,
+        /// Tensors present with the wrong shape.
+        misshaped: Vec<String>,
+    },
+    /// A tokenizer problem (file, vocabulary, input text).
+    #[error("tokenizer {origin}: {msg}")]
+    Tokenizer {
+        /// The tokenizer file or the text at fault.
+        origin: String,
+        /// What is wrong and how to fix it.
+        msg: String,
+    },
+    /// A text-embedding cache file cannot be read or written.
+    #[error("text-embedding cache {path}: {msg}")]
+    Cache {
+        /// The cache file.
+        path: PathBuf,
+        /// What is wrong.
+        msg: String,
+    },
+    /// A tensor operation failed.
+    #[error(transparent)]
+    Candle(#[from] candle_core::Error),
+}
+
+fn list(items: &[String]) -> String {
+    if items.is_empty() {
+        "none".to_string()
+    } else {
+        items.join(", ")
+    }
+}

@@ -1,0 +1,257 @@
+//! FastWAM's tokenizer wrapper (`HuggingfaceTokenizer(name, seq_len=128, clean='whitespace')`)
+//! over the `tokenizers` crate, reading the checkpoint's own `tokenizer.json`.
+//!
+//! Per prompt: clean ([`clean_whitespace`]), encode with `</s>` appended, truncate to
+//! `max_len` keeping `</s>` (127 tokens + `</s>` for 128), pad on the right with `<pad>` = 0.
+//! The mask is 1 over the tokens and `</s>`.
+
+use std::path::{Path, PathBuf};
+
+use candle_core::{Device, Tensor};
+use tokenizers::utils::padding::{PaddingDirection, PaddingParams, PaddingStrategy};
+use tokenizers::utils::truncation::{TruncationDirection, TruncationParams, TruncationStrategy};
+use tokenizers::Tokenizer;
+
+use super::clean::clean_whitespace;
+use super::TextError;
+
+/// FastWAM's `DEFAULT_PROMPT` (`robot_video_dataset.py`); `{task}` is the raw task string.
+pub const FASTWAM_PROMPT_TEMPLATE: &str =
+    "A video recorded from a robot's point of view executing the following instruction: {task}";
+
+/// FastWAM's context length (`tokenizer_max_len` / `context_len`).
+pub const CONTEXT_LEN: usize = 128;
+
+/// FastWAM's templated prompt for a task string (the task is inserted as is, as the reference
+/// does; cleaning happens at tokenization).
+///
+/// An empty or all-whitespace task is an error: it would embed the bare template.
+pub fn fastwam_prompt(task: &str) -> Result<String, TextError> {
+    if task.trim().is_empty() {
+        return Err(TextError::Tokenizer {
+            origin: format!("task {task:?}"),
+            msg: "the task string is empty; every episode needs an instruction (check the \
+                  dataset's meta/tasks file or the --prompt value)"
+                .into(),
+        });
+    }
+    Ok(FASTWAM_PROMPT_TEMPLATE.replace("{task}", task))
+}
+
+/// Token ids and masks of a batch of prompts, padded/truncated to `max_len`.
+#[derive(Debug, Clone, PartialEq)]
+pub struct TokenizedBatch {
+    /// `[b · max_len]` ids, row-major.
+    pub ids: Vec<u32>,
+    /// `[b · max_len]` mask, 1 = token (incl. `</s>`), 0 = padding.
+    pub mask: Vec<u32>,
+    /// Tokens kept per prompt (`mask.sum()`), `</s>` included.
+    pub n_valid: Vec<usize>,
+    /// Tokens per prompt before truncation, `</s>` included (> `max_len` means truncated).
+    pub n_before_truncation: Vec<usize>,
+    /// The padded length.
+    pub max_len: usize,
+}
+
+impl TokenizedBatch {
+    /// Number of prompts.
+    pub fn len(&self) -> usize {
+        self.n_valid.len()
+    }
+
+    /// Whether the batch is empty.
+    pub fn is_empty(&self) -> bool {
+        self.n_valid.is_empty()
+    }
+
+    /// Whether prompt `i` was cut to `max_len`.
+    pub fn truncated(&self, i: usize) -> bool {
+        self.n_before_truncation[i] > self.max_len
+    }
+
+    /// `(ids, mask)` as u32 tensors.
+    ///
+    /// # Shapes
+    /// → (`[b, max_len]`, `[b, max_len]`).
+    pub fn to_tensors(&self, device: &Device) -> candle_core::Result<(Tensor, Tensor)> {
+        let shape = (self.len(), self.max_len);
+        Ok((
+            Tensor::from_vec(self.ids.clone(), shape, device)?,
+            Tensor::from_vec(self.mask.clone(), shape, device)?,
+        ))
+    }
+}
+
+/// umT5's tokenizer with FastWAM's cleaning, truncation and padding.
+#[derive(Clone)]
+pub struct Umt5Tokenizer {
+    padded: Tokenizer,
+    raw: Tokenizer,
+    max_len: usize,
+    origin: PathBuf,
+}
+
+impl std::fmt::Debug for Umt5Tokenizer {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("Umt5Tokenizer")
+            .field("origin", &self.origin)
+            .field("max_len", &self.max_len)
+            .field("vocab_size", &self.vocab_size())
+            .finish()
+    }
+}
+
+/// Where a model folder keeps `tokenizer.json`: itself, `google/umt5-xxl/` (Wan's folders),
+/// or `tokenizer/`.
+const TOKENIZER_PLACES: [&str; 3] = [
+    "tokenizer.json",
+    "google/umt5-xxl/tokenizer.json",
+    "tokenizer/tokenizer.json",
+];
+
+impl Umt5Tokenizer {
+    /// Open `tokenizer.json` at `path` (the file, or a folder holding it in one of the usual
+    /// places) with FastWAM's `max_len` (128).
+    pub fn open(path: &Path, max_len: usize) -> Result<Self, TextError> {
+        let file = if path.is_file() {
+            path.to_path_buf()
+        } else {
+            TOKENIZER_PLACES
+                .iter()
+                .map(|p| path.join(p))
+                .find(|p| p.is_file())
+                .ok_or_else(|| TextError::NotFound {
+                    what: "tokenizer.json".into(),
+                    path: path.to_path_buf(),
+                    hint: format!(
+                        "expected one of {} under it, or pass --tokenizer FILE",
+                        TOKENIZER_PLACES.join(", ")
+                    ),
+                })?
+        };
+        let bad = |msg: String| TextError::Tokenizer {
+            origin: file.display().to_string(),
+            msg,
+        };
+        if max_len < 2 {
+            return Err(bad(format!(
+                "max_len {max_len} must be >= 2 (a token and </s>)"
+            )));
+        }
+        let mut raw = Tokenizer::from_file(&file).map_err(|e| bad(format!("cannot read: {e}")))?;
+        let pad_id = raw
+            .token_to_id("<pad>")
+            .ok_or_else(|| bad("no <pad> token; not a T5/umT5 tokenizer".into()))?;
+        let eos = raw.token_to_id("</s>");
+        if eos.is_none() {
+            return Err(bad("no </s> token; not a T5/umT5 tokenizer".into()));
+        }
+        raw.with_truncation(None)
+            .map_err(|e| bad(format!("cannot clear truncation: {e}")))?;
+        raw.with_padding(None);
+        let mut padded = raw.clone();
+        padded
+            .with_truncation(Some(TruncationParams {
+                direction: TruncationDirection::Right,
+                max_length: max_len,
+                strategy: TruncationStrategy::LongestFirst,
+                stride: 0,
+            }))
+            .map_err(|e| bad(format!("cannot set truncation: {e}")))?;
+        padded.with_padding(Some(PaddingParams {
+            strategy: PaddingStrategy::Fixed(max_len),
+            direction: PaddingDirection::Right,
+            pad_to_multiple_of: None,
+            pad_id,
+            pad_type_id: 0,
+            pad_token: "<pad>".into(),
+        }));
+        Ok(Self {
+            padded,
+            raw,
+            max_len,
+            origin: file,
+        })
+    }
+
+    /// Size of the vocabulary, added tokens included: the largest id + 1 it can produce.
+    pub fn vocab_size(&self) -> usize {
+        self.raw.get_vocab_size(true)
+    }
+
+    /// The `tokenizer.json` this was read from.
+    pub fn path(&self) -> &Path {
+        &self.origin
+    }
+
+    /// The padded length.
+    pub fn max_len(&self) -> usize {
+        self.max_len
+    }
+
+    /// Error unless every id this tokenizer produces has an embedding row. Spare rows are fine
+    /// (umT5's table has more rows than its tokenizer; they are never indexed).
+    pub fn check_embedding_rows(&self, rows: usize) -> Result<(), TextError> {
+        let v = self.vocab_size();
+        if v > rows {
+            return Err(TextError::Tokenizer {
+                origin: self.origin.display().to_string(),
+                msg: format!(
+                    "the tokenizer has {v} tokens but the encoder's token_embedding has only \
+                     {rows} rows: tokenizer and weights are from different models (use the \
+                     tokenizer shipped with the encoder, e.g. google/umt5-xxl/tokenizer.json)"
+                ),
+            });
+        }
+        Ok(())
+    }
+
+    /// Clean and tokenize prompts the way FastWAM does.
+    pub fn encode(&self, prompts: &[String]) -> Result<TokenizedBatch, TextError> {
+        let mut out = TokenizedBatch {
+            ids: Vec::with_capacity(prompts.len() * self.max_len),
+            mask: Vec::with_capacity(prompts.len() * self.max_len),
+            n_valid: Vec::with_capacity(prompts.len()),
+            n_before_truncation: Vec::with_capacity(prompts.len()),
+            max_len: self.max_len,
+        };
+        for prompt in prompts {
+            let bad = |msg: String| TextError::Tokenizer {
+                origin: format!("prompt {prompt:?}"),
+                msg,
+            };
+            let text = clean_whitespace(prompt);
+            if text.is_empty() {
+                return Err(bad(
+                    "empty after cleaning; give a non-empty instruction".into()
+                ));
+            }
+            let enc = self
+                .padded
+                .encode(text.as_str(), true)
+                .map_err(|e| bad(e.to_string()))?;
+            if enc.get_ids().len() != self.max_len {
+                return Err(bad(format!(
+                    "tokenizer returned {} ids, expected {}",
+                    enc.get_ids().len(),
+                    self.max_len
+                )));
+            }
+            let n_valid = enc.get_attention_mask().iter().filter(|m| **m != 0).count();
+            let n_before = if n_valid == self.max_len {
+                self.raw
+                    .encode(text.as_str(), true)
+                    .map_err(|e| bad(e.to_string()))?
+                    .get_ids()
+                    .len()
+            } else {
+                n_valid
+            };
+            out.ids.extend_from_slice(enc.get_ids());
+            out.mask.extend_from_slice(enc.get_attention_mask());
+            out.n_valid.push(n_valid);
+            out.n_before_truncation.push(n_before);
+        }
+        Ok(out)
+    }
+}
