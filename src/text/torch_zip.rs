@@ -108,8 +108,19 @@ pub struct PtArchive {
     pub prefix: String,
     /// Record names in file order, prefix included.
     pub records: Vec<String>,
-    /// `(name, tensor, storage info)` in the dict's order.
+    /// `(name, tensor, storage info)`; the order is the pickle parser's (candle reverses each
+    /// `SETITEMS` batch), so look tensors up by name ([`PtArchive::get`]).
     pub tensors: Vec<(String, PtTensor, PtStorageInfo)>,
+}
+
+impl PtArchive {
+    /// The tensor stored under `name`, with its storage info.
+    pub fn get(&self, name: &str) -> Option<(&PtTensor, &PtStorageInfo)> {
+        self.tensors
+            .iter()
+            .find(|(n, _, _)| n == name)
+            .map(|(_, t, i)| (t, i))
+    }
 }
 
 type Res<T> = Result<T, String>;
