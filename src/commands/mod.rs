@@ -2,6 +2,8 @@
 
 use clap::{Parser, Subcommand};
 
+pub mod encode_text;
+
 /// Post-train video World-Action Models with Robust-WAM.
 #[derive(Debug, Parser)]
 #[command(name = "robust-wam", version, about, long_about = None)]
@@ -14,6 +16,8 @@ pub struct Cli {
 enum Command {
     /// Run the frozen DINOv3 teacher over a LeRobot dataset and write its CLS targets.
     ExtractTargets,
+    /// Embed task strings with FastWAM's umT5 text encoder into the reference's cache format.
+    EncodeText(encode_text::EncodeTextArgs),
     /// Post-train a WAM with L_WAM + λ_align·L_align (not yet built).
     Finetune,
     /// Write a pruned inference checkpoint without teacher or alignment head (not yet built).
@@ -25,6 +29,7 @@ impl Cli {
     pub fn run(self) -> anyhow::Result<()> {
         match self.command {
             Command::ExtractTargets => anyhow::bail!("extract-targets: in progress"),
+            Command::EncodeText(args) => encode_text::run(args).map(|_| ()),
             Command::Finetune => anyhow::bail!(
                 "`finetune` is not yet built: it lands with the Robust-WAM post-training issue"
             ),

@@ -1,0 +1,258 @@
+//! `robust-wam encode-text` end to end on the fixture: the reference's file names, masks and
+//! (within bf16 tolerance) contexts; resume; v2.1 and v3.0 task files; bad input.
+
+use std::path::{Path, PathBuf};
+
+use candle_core::{DType, Device, IndexOp, Tensor};
+use robust_wam::commands::encode_text::{
+    run, CacheFormat, EncodeTextArgs, ProgressStyle, TextDtype,
+};
+use robust_wam::text::{read_cache_pt, read_cache_safetensors, FASTWAM_PROMPT_TEMPLATE};
+
+type Result<T> = std::result::Result<T, Box<dyn std::error::Error>>;
+
+fn root() -> PathBuf {
+    PathBuf::from(env!("CARGO_MANIFEST_DIR"))
+}
+
+fn fixture(name: &str) -> PathBuf {
+    root().join("tests/fixtures/umt5").join(name)
+}
+
+#[derive(serde::Deserialize)]
+struct PromptCase {
+    prompt: String,
+    cache_file: String,
+}
+
+fn prompt_cases() -> Result<Vec<PromptCase>> {
+    Ok(serde_json::from_str(&std::fs::read_to_string(fixture(
+        "prompts.json",
+    ))?)?)
+}
+
+/// A v2.1-style dataset whose meta/tasks.jsonl holds the fixture's raw tasks.
+fn dataset_with_tasks(dir: &Path, tasks: &[String]) -> Result<PathBuf> {
+    let ds = dir.join("ds");
+    std::fs::create_dir_all(ds.join("meta"))?;
+    let lines: Vec<String> = tasks
+        .iter()
+        .enumerate()
+        .map(|(i, t)| serde_json::json!({ "task_index": i, "task": t }).to_string())
+        .collect();
+    std::fs::write(ds.join("meta/tasks.jsonl"), lines.join("\n") + "\n")?;
+    Ok(ds)
+}
+
+fn args(datasets: Vec<PathBuf>, out: &Path, weights: &str, dtype: TextDtype) -> EncodeTextArgs {
+    EncodeTextArgs {
+        dataset: datasets,
+        prompt: vec![],
+        text_encoder: fixture(weights).display().to_string(),
+        tokenizer: Some(fixture("tokenizer")),
+        out: out.to_path_buf(),
+        dtype,
+        device: "cpu".into(),
+        batch_size: 3, // two batches for four prompts
+        context_len: 128,
+        enc_id: "wan22ti2v5b".into(),
+        format: CacheFormat::Both,
+        overwrite: false,
+        progress: ProgressStyle::None,
+    }
+}
+
+fn max_abs(a: &Tensor, b: &Tensor) -> Result<f32> {
+    Ok((a.to_dtype(DType::F32)? - b.to_dtype(DType::F32)?)?
+        .abs()?
+        .flatten_all()?
+        .max(0)?
+        .to_scalar::<f32>()?)
+}
+
+fn raw_tasks() -> Result<Vec<String>> {
+    let prefix = FASTWAM_PROMPT_TEMPLATE.replace("{task}", "");
+    Ok(prompt_cases()?
+        .iter()
+        .map(|c| c.prompt.strip_prefix(&prefix).unwrap().to_string())
+        .collect())
+}
+
+#[test]
+fn writes_the_reference_cache_files_and_resumes() -> Result<()> {
+    let cases = prompt_cases()?;
+    let dir = tempfile::tempdir()?;
+    let ds = dataset_with_tasks(dir.path(), &raw_tasks()?)?;
+    let out = dir.path().join("cache");
+    let summary = run(args(
+        vec![ds.clone()],
+        &out,
+        "model_bf16.safetensors",
+        TextDtype::Bf16,
+    ))?;
+    assert_eq!((summary.prompts, summary.new, summary.skipped), (4, 4, 0));
+    assert_eq!(summary.truncated.len(), 1);
+    assert_eq!(summary.truncated[0], (cases[2].prompt.clone(), 190));
+    let mut worst = 0f32;
+    for c in &cases {
+        let ours = read_cache_pt(&out.join(&c.cache_file), &Device::Cpu)?;
+        let theirs = read_cache_pt(&fixture(&format!("cache/{}", c.cache_file)), &Device::Cpu)?;
+        assert_eq!(ours.mask, theirs.mask, "mask of {}", c.cache_file);
+        assert_eq!(ours.context.dtype(), DType::BF16);
+        let err = max_abs(&ours.context, &theirs.context)?;
+        worst = worst.max(err);
+        assert!(err <= 0.1, "{}: bf16 context off by {err}", c.cache_file);
+        // The safetensors twin holds the same values.
+        let st_name = c.cache_file.replace(".pt", ".safetensors");
+        let twin = read_cache_safetensors(&out.join(st_name), &Device::Cpu)?;
+        assert_eq!(max_abs(&twin.context, &ours.context)?, 0.0);
+        assert_eq!(twin.mask, ours.mask);
+    }
+    println!("encode-text bf16 vs the reference's own cache files: max |Δ| = {worst:.3e}");
+
+    // Resume: nothing to do, files untouched.
+    let before = std::fs::read(out.join(&cases[0].cache_file))?;
+    let again = run(args(
+        vec![ds.clone()],
+        &out,
+        "model_bf16.safetensors",
+        TextDtype::Bf16,
+    ))?;
+    assert_eq!((again.new, again.skipped, again.overwritten), (0, 4, 0));
+    assert_eq!(std::fs::read(out.join(&cases[0].cache_file))?, before);
+
+    // A lost safetensors twin is re-made; --overwrite redoes everything.
+    std::fs::remove_file(out.join(cases[1].cache_file.replace(".pt", ".safetensors")))?;
+    let partial = run(args(
+        vec![ds.clone()],
+        &out,
+        "model_bf16.safetensors",
+        TextDtype::Bf16,
+    ))?;
+    assert_eq!((partial.new, partial.skipped), (1, 3));
+    let mut a = args(vec![ds], &out, "model_bf16.safetensors", TextDtype::Bf16);
+    a.overwrite = true;
+    let over = run(a)?;
+    assert_eq!((over.new, over.overwritten, over.skipped), (0, 4, 0));
+    let leftovers = std::fs::read_dir(&out)?
+        .filter_map(|e| e.ok())
+        .filter(|e| e.file_name().to_string_lossy().starts_with('.'))
+        .count();
+    assert_eq!(leftovers, 0, "no temp files left");
+    Ok(())
+}
+
+#[test]
+fn f32_compute_matches_the_f32_reference_up_to_bf16_storage() -> Result<()> {
+    let cases = prompt_cases()?;
+    let dir = tempfile::tempdir()?;
+    let ds = dataset_with_tasks(dir.path(), &raw_tasks()?)?;
+    let out = dir.path().join("cache");
+    let mut a = args(vec![ds], &out, "model.safetensors", TextDtype::F32);
+    a.format = CacheFormat::Pt;
+    run(a)?;
+    let ref_t = candle_core::safetensors::load(fixture("cases.safetensors"), &Device::Cpu)?;
+    for (i, c) in cases.iter().enumerate() {
+        let ours = read_cache_pt(&out.join(&c.cache_file), &Device::Cpu)?;
+        assert!(!out
+            .join(c.cache_file.replace(".pt", ".safetensors"))
+            .exists());
+        let want = ref_t["prompts.last_hidden_state"].i(i)?;
+        let err = max_abs(&ours.context, &want)?;
+        // bf16 storage of |x| <= 4.6 rounds by at most 2^-6 (+ f32 noise).
+        assert!(err <= 0.016, "{}: off by {err}", c.cache_file);
+    }
+    Ok(())
+}
+
+#[test]
+fn reads_v21_and_v30_task_files() -> Result<()> {
+    let dir = tempfile::tempdir()?;
+    let datasets = vec![
+        root().join("tests/fixtures/datasets/mw-v21-video"),
+        root().join("tests/fixtures/datasets/mw-v30-image"),
+    ];
+    let mut a = args(
+        datasets,
+        dir.path(),
+        "model_bf16.safetensors",
+        TextDtype::Bf16,
+    );
+    a.prompt = vec![
+        "  push the puck to the goal ".into(),
+        "turn on the stove".into(),
+    ];
+    let s = run(a)?;
+    // Both datasets hold the same 3 tasks; the first --prompt (stripped) is one of them too.
+    assert_eq!((s.prompts, s.new), (4, 4));
+    let name = robust_wam::text::cache_file_name(
+        &FASTWAM_PROMPT_TEMPLATE.replace("{task}", "pick up the puck and place it at the goal"),
+        128,
+        "wan22ti2v5b",
+    );
+    assert!(dir.path().join(name).is_file());
+    Ok(())
+}
+
+#[test]
+fn empty_task_is_an_error_naming_the_dataset() -> Result<()> {
+    let dir = tempfile::tempdir()?;
+    let ds = dataset_with_tasks(dir.path(), &["pick it".into(), "   ".into()])?;
+    let err = run(args(
+        vec![ds.clone()],
+        &dir.path().join("c"),
+        "model.safetensors",
+        TextDtype::F32,
+    ))
+    .unwrap_err();
+    let msg = format!("{err:#}");
+    assert!(
+        msg.contains("task_index 1") && msg.contains("task string is empty"),
+        "{msg}"
+    );
+    assert!(msg.contains(&ds.display().to_string()), "{msg}");
+    Ok(())
+}
+
+#[test]
+fn cli_reports_errors_and_exits_nonzero() -> Result<()> {
+    let dir = tempfile::tempdir()?;
+    let bin = env!("CARGO_BIN_EXE_robust-wam");
+    let out = std::process::Command::new(bin)
+        .args([
+            "encode-text",
+            "--prompt",
+            "pick it",
+            "--text-encoder",
+            "Wan-AI/Wan2.1-T2V-1.3B",
+        ])
+        .arg("--out")
+        .arg(dir.path())
+        .output()?;
+    assert!(!out.status.success());
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(err.contains("repo ids are not resolved yet"), "{err}");
+
+    // A tokenizer bigger than the embedding table.
+    let weights = dir.path().join("small.safetensors");
+    let mut t = candle_core::safetensors::load(fixture("model.safetensors"), &Device::Cpu)?;
+    let emb = t["token_embedding.weight"].i(..100)?.contiguous()?;
+    t.insert("token_embedding.weight".into(), emb);
+    candle_core::safetensors::save(&t, &weights)?;
+    let out = std::process::Command::new(bin)
+        .args(["encode-text", "--prompt", "pick it", "--progress", "none"])
+        .arg("--text-encoder")
+        .arg(&weights)
+        .arg("--tokenizer")
+        .arg(fixture("tokenizer"))
+        .arg("--out")
+        .arg(dir.path().join("c"))
+        .output()?;
+    assert!(!out.status.success());
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(
+        err.contains("191 tokens") && err.contains("only 100 rows"),
+        "{err}"
+    );
+    Ok(())
+}
