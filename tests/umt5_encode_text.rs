@@ -207,7 +207,8 @@ fn empty_task_is_an_error_naming_the_dataset() -> Result<()> {
     .unwrap_err();
     let msg = format!("{err:#}");
     assert!(
-        msg.contains("task_index 1") && msg.contains("task string is empty"),
+        msg.contains("task_index 1")
+            && msg.contains("is empty; every episode needs an instruction"),
         "{msg}"
     );
     assert!(msg.contains(&ds.display().to_string()), "{msg}");

@@ -114,7 +114,7 @@ fn cleaning_matches_python_on_edge_cases() -> Result<()> {
 #[test]
 fn empty_task_and_empty_prompt_are_clear_errors() -> Result<()> {
     let err = fastwam_prompt("  \t").unwrap_err().to_string();
-    assert!(err.contains("task string is empty"), "{err}");
+    assert!(err.contains("task string \"  \\t\" is empty"), "{err}");
     assert_eq!(
         fastwam_prompt("turn on the stove")?,
         "A video recorded from a robot's point of view executing the following instruction: turn on the stove"

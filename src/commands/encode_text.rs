@@ -289,6 +289,7 @@ pub fn run(args: EncodeTextArgs) -> Result<EncodeTextSummary> {
         truncated: Vec::new(),
     };
     if todo.is_empty() {
+        report(&args, &summary, 0, 0.0);
         return Ok(summary);
     }
 
@@ -407,22 +408,29 @@ pub fn run(args: EncodeTextArgs) -> Result<EncodeTextSummary> {
     if let Some(b) = &bar {
         b.finish();
     }
+    report(&args, &summary, todo.len(), start.elapsed().as_secs_f64());
+    Ok(summary)
+}
+
+/// The closing lines, as the reference logs them.
+fn report(args: &EncodeTextArgs, summary: &EncodeTextSummary, encoded: usize, secs: f64) {
     eprintln!(
-        "Over-length prompts (truncated to {}): {}/{}",
+        "Over-length prompts (truncated to {} tokens): {}/{encoded}",
         args.context_len,
         summary.truncated.len(),
-        todo.len()
     );
+    let rate = if secs > 0.0 {
+        format!(", {:.2} prompts/s", encoded as f64 / secs)
+    } else {
+        String::new()
+    };
     eprintln!(
-        "Cache dir: {} | new={} overwrite={} skip={} ({:.1}s, {:.2} prompts/s)",
+        "Cache dir: {} | new={} overwrite={} skip={} ({secs:.1}s{rate})",
         args.out.display(),
         summary.new,
         summary.overwritten,
         summary.skipped,
-        start.elapsed().as_secs_f64(),
-        todo.len() as f64 / start.elapsed().as_secs_f64().max(1e-9)
     );
-    Ok(summary)
 }
 
 #[cfg(test)]

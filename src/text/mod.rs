@@ -81,6 +81,9 @@ pub enum TextError {
         /// Tensors present with the wrong shape.
         misshaped: Vec<String>,
     },
+    /// An input text that cannot be embedded (e.g. an empty task string).
+    #[error("{0}")]
+    Input(String),
     /// A tokenizer problem (file, vocabulary, input text).
     #[error("tokenizer {origin}: {msg}")]
     Tokenizer {

@@ -28,12 +28,10 @@ pub const CONTEXT_LEN: usize = 128;
 /// An empty or all-whitespace task is an error: it would embed the bare template.
 pub fn fastwam_prompt(task: &str) -> Result<String, TextError> {
     if task.trim().is_empty() {
-        return Err(TextError::Tokenizer {
-            origin: format!("task {task:?}"),
-            msg: "the task string is empty; every episode needs an instruction (check the \
-                  dataset's meta/tasks file or the --prompt value)"
-                .into(),
-        });
+        return Err(TextError::Input(format!(
+            "the task string {task:?} is empty; every episode needs an instruction (check the \
+             dataset's meta/tasks file or the --prompt value)"
+        )));
     }
     Ok(FASTWAM_PROMPT_TEMPLATE.replace("{task}", task))
 }
