@@ -9,7 +9,7 @@
 //! through the same path `encode-text` uses, so load-time memory is measured too.
 //!
 //! Run: `cargo bench --bench umt5` (env: UMT5_BENCH_LAYERS, UMT5_BENCH_VOCAB,
-//! UMT5_BENCH_BATCHES="1,8", UMT5_BENCH_DTYPES="f32,bf16", UMT5_BENCH_REPS=2).
+//! UMT5_BENCH_BATCHES="1,8" or "none", UMT5_BENCH_DTYPES="f32,bf16", UMT5_BENCH_REPS=2).
 
 use std::collections::HashMap;
 use std::time::Instant;
@@ -50,8 +50,10 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
     let layers: usize = env_or("UMT5_BENCH_LAYERS", "2").parse()?;
     let vocab: usize = env_or("UMT5_BENCH_VOCAB", "32128").parse()?;
     let reps: usize = env_or("UMT5_BENCH_REPS", "2").parse()?;
+    // "none" measures loading only.
     let batches: Vec<usize> = env_or("UMT5_BENCH_BATCHES", "1,8")
         .split(',')
+        .filter(|s| s.trim() != "none")
         .map(|s| s.trim().parse())
         .collect::<Result<_, _>>()?;
     let dtypes: Vec<String> = env_or("UMT5_BENCH_DTYPES", "f32,bf16")

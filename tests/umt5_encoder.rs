@@ -397,3 +397,71 @@ fn naive_forward(
     }
     out
 }
+
+/// Wan's own checkpoint is a `.pth` state dict: write the fixture's weights as one (with our
+/// torch.save writer) and load it through the same strict path.
+#[test]
+fn wan_pth_state_dict_loads_and_agrees() -> Result<()> {
+    use robust_wam::text::torch_zip::{torch_save_bytes, PtDType, PtTensor};
+    let t = fixture_tensors()?;
+    let mut names: Vec<&String> = t.keys().collect();
+    names.sort();
+    let pts: Vec<(String, PtTensor)> = names
+        .iter()
+        .map(|n| {
+            let v = t[*n].flatten_all()?.to_vec1::<f32>()?;
+            Ok((
+                (*n).clone(),
+                PtTensor {
+                    dtype: PtDType::F32,
+                    shape: t[*n].dims().to_vec(),
+                    data: v.iter().flat_map(|x| x.to_le_bytes()).collect(),
+                },
+            ))
+        })
+        .collect::<Result<_>>()?;
+    let refs: Vec<(&str, &PtTensor)> = pts.iter().map(|(n, p)| (n.as_str(), p)).collect();
+    let dir = tempfile::tempdir()?;
+    let p = dir.path().join("models_t5_umt5-xxl-enc-bf16.pth");
+    std::fs::write(&p, torch_save_bytes(&refs, "archive", &"1".repeat(40))?)?;
+    let w = Umt5Weights::open(dir.path())?;
+    assert_eq!(w.files(), &[p]);
+    let enc = w.load(DType::F32, &Device::Cpu)?;
+    let c = cases()?;
+    let out = enc.forward(&c["short.input_ids"], Some(&c["short.attention_mask"]))?;
+    let err = max_abs(&out, &c["short.last_hidden_state"])?;
+    assert!(err <= 1e-4, ".pth load off by {err}");
+    Ok(())
+}
+
+/// transformers-style shards in a folder load as one checkpoint.
+#[test]
+fn sharded_safetensors_folder_loads() -> Result<()> {
+    let t = fixture_tensors()?;
+    let (mut a, mut b) = (HashMap::new(), HashMap::new());
+    for (i, (k, v)) in t.iter().enumerate() {
+        if i % 2 == 0 {
+            a.insert(k.clone(), v.clone());
+        } else {
+            b.insert(k.clone(), v.clone());
+        }
+    }
+    let dir = tempfile::tempdir()?;
+    write_st(dir.path(), "model-00001-of-00002.safetensors", &a)?;
+    write_st(dir.path(), "model-00002-of-00002.safetensors", &b)?;
+    let w = Umt5Weights::open(dir.path())?;
+    assert_eq!(w.files().len(), 2);
+    let enc = w.load(DType::F32, &Device::Cpu)?;
+    let c = cases()?;
+    let out = enc.forward(&c["short.input_ids"], Some(&c["short.attention_mask"]))?;
+    assert!(max_abs(&out, &c["short.last_hidden_state"])? <= 1e-4);
+    // A file that is not safetensors is named.
+    let junk = dir.path().join("junk.safetensors");
+    std::fs::write(&junk, b"\x10\x00\x00\x00\x00\x00\x00\x00{not json}      ")?;
+    let msg = Umt5Weights::open(&junk).unwrap_err().to_string();
+    assert!(
+        msg.contains("junk.safetensors") && msg.contains("bad header JSON"),
+        "{msg}"
+    );
+    Ok(())
+}

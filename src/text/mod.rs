@@ -17,6 +17,7 @@ pub mod clean;
 pub mod config;
 pub mod encoder;
 mod html_entities;
+mod streamed;
 pub mod tokenizer;
 pub mod torch_zip;
 pub mod weights;

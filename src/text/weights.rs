@@ -10,6 +10,7 @@ use std::path::{Path, PathBuf};
 use candle_core::{DType, Device};
 use candle_nn::VarBuilder;
 
+use super::streamed::StreamedSafetensors;
 use super::{TextError, Umt5Config, Umt5Encoder};
 
 /// The two key layouts a umT5 encoder checkpoint comes in.
@@ -278,10 +279,14 @@ impl Umt5Weights {
             msg: e.to_string(),
         };
         let vb = match self.format {
-            // SAFETY: the files are memory-mapped read-only; we do not modify them while loading.
-            WeightFormat::Safetensors => unsafe {
-                VarBuilder::from_mmaped_safetensors(&self.files, dtype, device).map_err(wrap)?
-            },
+            WeightFormat::Safetensors => {
+                let st =
+                    StreamedSafetensors::open(&self.files).map_err(|msg| TextError::Weights {
+                        path: self.files[0].clone(),
+                        msg,
+                    })?;
+                VarBuilder::from_backend(Box::new(st), dtype, device.clone())
+            }
             WeightFormat::Pth => {
                 if self.files.len() != 1 {
                     return Err(TextError::Weights {
@@ -337,11 +342,9 @@ fn list_tensors(
         }
         match format {
             WeightFormat::Safetensors => {
-                // SAFETY: read-only map of a file we do not modify while it is mapped.
-                let st = unsafe { candle_core::safetensors::MmapedSafetensors::new(f) }
-                    .map_err(|e| err(format!("not a safetensors file: {e}")))?;
-                for (name, view) in st.tensors() {
-                    out.insert(name, view.shape().to_vec());
+                let st = StreamedSafetensors::open(std::slice::from_ref(f)).map_err(err)?;
+                for (name, shape) in st.shapes() {
+                    out.insert(name.clone(), shape.clone());
                 }
             }
             WeightFormat::Pth => {
