@@ -164,3 +164,49 @@ fn shorter_max_len_truncates_keeping_eos() -> Result<()> {
     assert_eq!(ids.dims(), &[1, 8]);
     Ok(())
 }
+
+/// FastWAM's two paths to a context: `encode_prompt` on the fly, and the dataset's cache read.
+#[test]
+fn on_the_fly_and_cached_contexts_match_the_reference() -> Result<()> {
+    use robust_wam::text::{load_cached_context, FastWamTextEncoder, FASTWAM_ENC_ID};
+    let cases = prompt_cases()?;
+    let prefix = robust_wam::text::FASTWAM_PROMPT_TEMPLATE.replace("{task}", "");
+    let tasks: Vec<String> = cases
+        .iter()
+        .map(|c| c.prompt.strip_prefix(&prefix).unwrap().to_string())
+        .collect();
+    let ref_t = candle_core::safetensors::load(fixture("cases.safetensors"), &Device::Cpu)?;
+    let max_abs = |a: &candle_core::Tensor, b: &candle_core::Tensor| -> Result<f32> {
+        Ok((a.to_dtype(DType::F32)? - b.to_dtype(DType::F32)?)?
+            .abs()?
+            .flatten_all()?
+            .max(0)?
+            .to_scalar::<f32>()?)
+    };
+    let text = FastWamTextEncoder::open(
+        &fixture("model.safetensors"),
+        Some(&fixture("tokenizer")),
+        CONTEXT_LEN,
+        DType::F32,
+        &Device::Cpu,
+    )?;
+    let ctx = text.encode_tasks(&tasks)?;
+    assert!(max_abs(&ctx, &ref_t["prompts.context"])? <= 1e-4);
+    for (i, task) in tasks.iter().enumerate() {
+        let cached =
+            load_cached_context(&fixture("cache"), task, 128, FASTWAM_ENC_ID, &Device::Cpu)?;
+        let want = ref_t["prompts.bf16.context"].get(i)?;
+        assert_eq!(max_abs(&cached, &want)?, 0.0, "cached context {i}");
+    }
+    let err = load_cached_context(
+        &fixture("cache"),
+        "open the drawer",
+        128,
+        FASTWAM_ENC_ID,
+        &Device::Cpu,
+    )
+    .unwrap_err()
+    .to_string();
+    assert!(err.contains("robust-wam encode-text"), "{err}");
+    Ok(())
+}

@@ -15,8 +15,8 @@ use anyhow::{bail, Context, Result};
 use candle_core::{DType, Device, IndexOp};
 
 use crate::text::{
-    cache_paths, fastwam_prompt, write_cache_pt, write_cache_safetensors, TextEmbedding,
-    Umt5Tokenizer, Umt5Weights, CONTEXT_LEN, FASTWAM_ENC_ID,
+    cache_paths, fastwam_prompt, write_cache_pt, write_cache_safetensors, FastWamTextEncoder,
+    TextEmbedding, CONTEXT_LEN, FASTWAM_ENC_ID,
 };
 
 /// Encoder compute precision.
@@ -296,36 +296,31 @@ pub fn run(args: EncodeTextArgs) -> Result<EncodeTextSummary> {
     // 3. Encoder and tokenizer (checked against each other before any work).
     let device = parse_device(&args.device)?;
     let enc_path = resolve_encoder(&args.text_encoder)?;
-    let weights = Umt5Weights::open(&enc_path)?;
-    let tok_path = args.tokenizer.clone().unwrap_or_else(|| {
-        if enc_path.is_file() {
-            enc_path.parent().map(Path::to_path_buf).unwrap_or_default()
-        } else {
-            enc_path.clone()
-        }
-    });
-    let tokenizer = Umt5Tokenizer::open(&tok_path, args.context_len)?;
-    tokenizer.check_embedding_rows(weights.config().vocab)?;
     let dtype = match args.dtype {
         TextDtype::Bf16 => DType::BF16,
         TextDtype::F32 => DType::F32,
     };
     let t0 = Instant::now();
-    let encoder = weights.load(dtype, &device)?;
-    let cfg = encoder.config();
+    let text = FastWamTextEncoder::open(
+        &enc_path,
+        args.tokenizer.as_deref(),
+        args.context_len,
+        dtype,
+        &device,
+    )?;
+    let cfg = text.encoder().config();
     eprintln!(
-        "Encoder {} ({:?} keys, {} layers, d_model {}, {:.1} M params) in {:?} on {:?}, loaded \
-         in {:.1}s; tokenizer {} ({} tokens).",
+        "Encoder {} ({} layers, d_model {}, {:.1} M params) in {:?} on {:?}, loaded in {:.1}s; \
+         tokenizer {} ({} tokens).",
         enc_path.display(),
-        weights.layout(),
         cfg.num_layers,
         cfg.dim,
         cfg.num_params() as f64 / 1e6,
         dtype,
         device,
         t0.elapsed().as_secs_f64(),
-        tokenizer.path().display(),
-        tokenizer.vocab_size()
+        text.tokenizer().path().display(),
+        text.tokenizer().vocab_size()
     );
     std::fs::create_dir_all(&args.out)
         .with_context(|| format!("creating {}", args.out.display()))?;
@@ -349,9 +344,7 @@ pub fn run(args: EncodeTextArgs) -> Result<EncodeTextSummary> {
     let start = Instant::now();
     let mut done = 0usize;
     for batch in todo.chunks(args.batch_size) {
-        let tokens = tokenizer.encode(batch)?;
-        let (ids, mask) = tokens.to_tensors(&device)?;
-        let hidden = encoder.forward(&ids, Some(&mask))?; // [b, L, d], raw (not zeroed)
+        let (hidden, tokens) = text.encode_prompts_raw(batch)?; // [b, L, d], raw (not zeroed)
         for (i, prompt) in batch.iter().enumerate() {
             if tokens.truncated(i) {
                 let msg = format!(

@@ -9,6 +9,8 @@
 //! - [`encoder`]: the blocks, key names spelled as in Wan's checkpoint.
 //! - [`weights`]: strict loading of Wan or transformers key names (`.safetensors`, `.pth`).
 //! - [`tokenizer`], [`clean`]: FastWAM's prompt template, text cleaning, truncation, padding.
+//! - [`pipeline`]: a prompt's context on the fly ([`FastWamTextEncoder`]) or from the cache
+//!   ([`load_cached_context`]), as `finetune` / `predict` need it.
 //! - [`cache`], [`torch_zip`]: the reference's cache files (`torch.save` zip) and a safetensors
 //!   twin.
 
@@ -17,6 +19,7 @@ pub mod clean;
 pub mod config;
 pub mod encoder;
 mod html_entities;
+pub mod pipeline;
 mod streamed;
 pub mod tokenizer;
 pub mod torch_zip;
@@ -31,6 +34,7 @@ pub use cache::{
 pub use clean::clean_whitespace;
 pub use config::Umt5Config;
 pub use encoder::{relative_position_bucket, zero_padded_rows, Umt5Encoder};
+pub use pipeline::{load_cached_context, FastWamTextEncoder};
 pub use tokenizer::{
     fastwam_prompt, TokenizedBatch, Umt5Tokenizer, CONTEXT_LEN, FASTWAM_PROMPT_TEMPLATE,
 };
