@@ -243,6 +243,18 @@ fn declared_config_must_match_the_shapes() -> Result<()> {
 /// evaluation of the spec (ARCHITECTURE §3) on seeded random weights.
 #[test]
 fn synthetic_config_with_other_widths_matches_a_naive_reference() -> Result<()> {
+    synthetic_case(false, false)
+}
+
+/// Wan's `shared_pos = true` (one encoder-wide bias table), under Wan names and under
+/// transformers' T5 names (the table in block 0 only).
+#[test]
+fn synthetic_shared_position_bias_matches_a_naive_reference() -> Result<()> {
+    synthetic_case(true, false)?;
+    synthetic_case(true, true)
+}
+
+fn synthetic_case(shared_pos: bool, hf_names: bool) -> Result<()> {
     use rand::{Rng, SeedableRng};
     let cfg = Umt5Config {
         vocab: 50,
@@ -252,7 +264,7 @@ fn synthetic_config_with_other_widths_matches_a_naive_reference() -> Result<()> 
         num_heads: 5,
         num_layers: 3,
         num_buckets: 16,
-        shared_pos: false,
+        shared_pos,
         max_dist: 128,
         eps: 1e-6,
     };
@@ -291,7 +303,7 @@ fn synthetic_config_with_other_widths_matches_a_naive_reference() -> Result<()> 
     let want = naive_forward(&cfg, &weights, &ids, &mask, b, l);
     let want = Tensor::from_vec(want, (b, l, cfg.dim), &Device::Cpu)?;
     let err = max_abs(&out, &want)?;
-    println!("synthetic config: candle vs naive max |Δ| = {err:.3e}");
+    println!("synthetic config (shared_pos {shared_pos}, HF names {hf_names}): candle vs naive max |Δ| = {err:.3e}");
     assert!(err <= 1e-4, "synthetic config off by {err}");
     Ok(())
 }
@@ -346,7 +358,11 @@ fn naive_forward(
                     .collect()
             };
             let (q, k, v) = (proj("q"), proj("k"), proj("v"));
-            let table = get(&format!("{p}.pos_embedding.embedding.weight"));
+            let table = if cfg.shared_pos {
+                get("pos_embedding.embedding.weight")
+            } else {
+                get(&format!("{p}.pos_embedding.embedding.weight"))
+            };
             let hd = cfg.head_dim();
             let mut merged = vec![vec![0f64; cfg.dim_attn]; l];
             for head in 0..cfg.num_heads {

@@ -26,7 +26,8 @@ pub struct Umt5Config {
     pub num_layers: usize,
     /// Relative-position buckets per block table.
     pub num_buckets: usize,
-    /// Wan's `shared_pos`; umT5 is `false` (one bias table per block). `true` is rejected.
+    /// Wan's `shared_pos`: `false` for umT5 (one bias table per block); `true` is Wan's T5
+    /// option with one encoder-wide table (`pos_embedding.embedding.weight`).
     #[serde(default)]
     pub shared_pos: bool,
     /// Largest distance the log buckets resolve (always 128 in Wan).
@@ -108,12 +109,14 @@ impl Umt5Config {
 
     /// Parameter count (embedding included).
     pub fn num_params(&self) -> usize {
+        let bias = self.num_buckets * self.num_heads;
         let per_block = 2 * self.dim
             + 3 * self.dim * self.dim_attn
             + self.dim_attn * self.dim
             + 3 * self.dim * self.dim_ffn
-            + self.num_buckets * self.num_heads;
-        self.vocab * self.dim + self.num_layers * per_block + self.dim
+            + if self.shared_pos { 0 } else { bias };
+        let shared = if self.shared_pos { bias } else { 0 };
+        self.vocab * self.dim + shared + self.num_layers * per_block + self.dim
     }
 
     /// Parse a config from JSON in any of three forms: Wan's argument names (this struct),
@@ -190,12 +193,6 @@ impl Umt5Config {
                 self.num_buckets
             ));
         }
-        if self.shared_pos {
-            return Err(
-                "shared_pos = true (one bias for all blocks) is not umT5; FastWAM uses false"
-                    .to_string(),
-            );
-        }
         if self.eps.is_nan() || self.eps <= 0.0 {
             return Err(format!("eps {} must be > 0", self.eps));
         }
@@ -239,7 +236,7 @@ mod tests {
         c.dim_attn = 63;
         assert!(c.validate().unwrap_err().contains("divisible"));
         c = Umt5Config::tiny();
-        c.shared_pos = true;
+        c.num_buckets = 2;
         assert!(c.validate().is_err());
     }
 }

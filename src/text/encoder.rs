@@ -232,7 +232,8 @@ struct Block {
     attn: Attention,
     norm2: RmsNorm,
     ffn: FeedForward,
-    pos_embedding: RelativeBias,
+    /// This block's own table (umT5, `shared_pos = false`); `None` when the encoder shares one.
+    pos_embedding: Option<RelativeBias>,
 }
 
 impl Block {
@@ -242,15 +243,30 @@ impl Block {
             attn: Attention::new(cfg, vb.pp("attn"))?,
             norm2: RmsNorm::new(cfg.dim, cfg.eps, vb.pp("norm2"))?,
             ffn: FeedForward::new(cfg, vb.pp("ffn"))?,
-            pos_embedding: RelativeBias::new(cfg, vb.pp("pos_embedding"))?,
+            pos_embedding: if cfg.shared_pos {
+                None
+            } else {
+                Some(RelativeBias::new(cfg, vb.pp("pos_embedding"))?)
+            },
         })
     }
 
     /// # Shapes
-    /// `xs [b, l, dim]`, `keep [b, 1, 1, l]` u8 key mask (1 = token) or `None` → `[b, l, dim]`.
-    fn forward(&self, xs: &Tensor, keep: Option<&Tensor>) -> Result<Tensor> {
+    /// `xs [b, l, dim]`, `keep [b, 1, 1, l]` u8 key mask (1 = token) or `None`, `shared`
+    /// `[1, h, l, l]` (the encoder-wide bias when `shared_pos`) → `[b, l, dim]`.
+    fn forward(
+        &self,
+        xs: &Tensor,
+        keep: Option<&Tensor>,
+        shared: Option<&Tensor>,
+    ) -> Result<Tensor> {
         let (b, l, _) = xs.dims3()?;
-        let bias = self.pos_embedding.forward(l, l)?.to_dtype(xs.dtype())?; // [1, h, l, l]
+        let bias = match (&self.pos_embedding, shared) {
+            (Some(own), _) => own.forward(l, l)?,
+            (None, Some(shared)) => shared.clone(),
+            (None, None) => candle_core::bail!("block without a position bias and no shared one"),
+        }
+        .to_dtype(xs.dtype())?; // [1, h, l, l]
         let bias = match keep {
             None => bias,
             Some(keep) => {
@@ -279,6 +295,8 @@ fn dtype_min(dtype: DType) -> f32 {
 #[derive(Debug, Clone)]
 pub struct Umt5Encoder {
     token_embedding: Embedding,
+    /// The encoder-wide bias table when `shared_pos` (Wan's T5 option; umT5 has none).
+    pos_embedding: Option<RelativeBias>,
     blocks: Vec<Block>,
     norm: RmsNorm,
     cfg: Umt5Config,
@@ -296,8 +314,14 @@ impl Umt5Encoder {
         let blocks = (0..cfg.num_layers)
             .map(|i| Block::new(cfg, vb.pp("blocks").pp(i)))
             .collect::<Result<Vec<_>>>()?;
+        let pos_embedding = if cfg.shared_pos {
+            Some(RelativeBias::new(cfg, vb.pp("pos_embedding"))?)
+        } else {
+            None
+        };
         Ok(Self {
             token_embedding: Embedding::new(emb, cfg.dim),
+            pos_embedding,
             blocks,
             norm: RmsNorm::new(cfg.dim, cfg.eps, vb.pp("norm"))?,
             cfg: cfg.clone(),
@@ -351,10 +375,14 @@ impl Umt5Encoder {
             }
         };
         let mut xs = self.token_embedding.forward(ids)?; // [b, l, dim]
+        let shared = match &self.pos_embedding {
+            Some(p) => Some(p.forward(l, l)?), // [1, h, l, l]
+            None => None,
+        };
         let mut hidden = Vec::with_capacity(self.blocks.len() + 1);
         hidden.push(xs.clone());
         for block in &self.blocks {
-            xs = block.forward(&xs, keep.as_ref())?;
+            xs = block.forward(&xs, keep.as_ref(), shared.as_ref())?;
             hidden.push(xs.clone());
         }
         Ok((self.norm.forward(&xs)?, hidden))
@@ -370,14 +398,19 @@ impl Umt5Encoder {
         zero_padded_rows(&hidden, mask)
     }
 
-    /// Block `block`'s own position bias `E_i[bucket(key − query)]`.
+    /// Block `block`'s position bias `E_i[bucket(key − query)]` (the shared one when
+    /// `shared_pos`).
     ///
     /// # Shapes
-    /// → `[1, num_heads, len, len]` (f32 table dtype as loaded).
+    /// → `[1, num_heads, len, len]` (table dtype as loaded).
     pub fn position_bias(&self, block: usize, len: usize) -> Result<Tensor> {
-        match self.blocks.get(block) {
-            Some(b) => b.pos_embedding.forward(len, len),
-            None => candle_core::bail!(
+        match (self.blocks.get(block), &self.pos_embedding) {
+            (Some(b), shared) => match (&b.pos_embedding, shared) {
+                (Some(own), _) => own.forward(len, len),
+                (None, Some(shared)) => shared.forward(len, len),
+                (None, None) => candle_core::bail!("block {block} has no position bias"),
+            },
+            (None, _) => candle_core::bail!(
                 "block {block} out of range: the encoder has {} blocks",
                 self.blocks.len()
             ),

@@ -37,6 +37,12 @@ pub fn expected_tensors(cfg: &Umt5Config) -> Vec<(String, Vec<usize>)> {
         "token_embedding.weight".to_string(),
         vec![cfg.vocab, cfg.dim],
     )];
+    if cfg.shared_pos {
+        out.push((
+            "pos_embedding.embedding.weight".to_string(),
+            vec![cfg.num_buckets, cfg.num_heads],
+        ));
+    }
     for i in 0..cfg.num_layers {
         let p = format!("blocks.{i}");
         out.push((format!("{p}.norm1.weight"), vec![cfg.dim]));
@@ -48,19 +54,27 @@ pub fn expected_tensors(cfg: &Umt5Config) -> Vec<(String, Vec<usize>)> {
         out.push((format!("{p}.ffn.gate.0.weight"), vec![cfg.dim_ffn, cfg.dim]));
         out.push((format!("{p}.ffn.fc1.weight"), vec![cfg.dim_ffn, cfg.dim]));
         out.push((format!("{p}.ffn.fc2.weight"), vec![cfg.dim, cfg.dim_ffn]));
-        out.push((
-            format!("{p}.pos_embedding.embedding.weight"),
-            vec![cfg.num_buckets, cfg.num_heads],
-        ));
+        if !cfg.shared_pos {
+            out.push((
+                format!("{p}.pos_embedding.embedding.weight"),
+                vec![cfg.num_buckets, cfg.num_heads],
+            ));
+        }
     }
     out.push(("norm.weight".to_string(), vec![cfg.dim]));
     out
 }
 
 /// transformers name of a Wan key (ARCHITECTURE §2's table); `None` for a name outside it.
+/// A shared bias (`pos_embedding.embedding.weight`) is block 0's table in transformers' T5.
 pub fn wan_to_hf(name: &str) -> Option<String> {
     match name {
         "token_embedding.weight" => return Some("shared.weight".into()),
+        "pos_embedding.embedding.weight" => {
+            return Some(
+                "encoder.block.0.layer.0.SelfAttention.relative_attention_bias.weight".into(),
+            )
+        }
         "norm.weight" => return Some("encoder.final_layer_norm.weight".into()),
         _ => {}
     }
@@ -200,6 +214,18 @@ impl Umt5Weights {
                     wan_shapes.insert(w, (file_name.clone(), shape.clone()));
                 }
                 None => unexpected.push(format!("{file_name} {shape:?}")),
+            }
+        }
+        // transformers' T5 keeps one bias, in block 0, shared by every block (Wan's
+        // shared_pos); umT5 has one per block.
+        let bias0 = "blocks.0.pos_embedding.embedding.weight";
+        if layout == KeyLayout::Transformers
+            && wan_shapes.contains_key(bias0)
+            && wan_shapes.contains_key("blocks.1.norm1.weight")
+            && !wan_shapes.contains_key("blocks.1.pos_embedding.embedding.weight")
+        {
+            if let Some(v) = wan_shapes.remove(bias0) {
+                wan_shapes.insert("pos_embedding.embedding.weight".into(), v);
             }
         }
         let cfg = match declared {
@@ -380,7 +406,12 @@ fn infer_config(shapes: &BTreeMap<String, (String, Vec<usize>)>) -> Result<Umt5C
     }
     let q = get("blocks.0.attn.q.weight", 2)?;
     let fc1 = get("blocks.0.ffn.fc1.weight", 2)?;
-    let pos = get("blocks.0.pos_embedding.embedding.weight", 2)?;
+    let shared_pos = shapes.contains_key("pos_embedding.embedding.weight");
+    let pos = if shared_pos {
+        get("pos_embedding.embedding.weight", 2)?
+    } else {
+        get("blocks.0.pos_embedding.embedding.weight", 2)?
+    };
     let cfg = Umt5Config {
         vocab: emb[0],
         dim: emb[1],
@@ -389,7 +420,7 @@ fn infer_config(shapes: &BTreeMap<String, (String, Vec<usize>)>) -> Result<Umt5C
         num_heads: pos[1],
         num_layers,
         num_buckets: pos[0],
-        shared_pos: false,
+        shared_pos,
         max_dist: 128,
         eps: 1e-6,
     };
