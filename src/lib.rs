@@ -8,6 +8,7 @@
 //! - [`targets`]: the on-disk format of extracted teacher targets (shards + manifest).
 //! - [`nn`]: small differentiable building blocks (norms, RoPE, attention, embeddings).
 //! - [`wam`]: the WorldActionModel abstraction, flow matching, and one folder per family (FastWAM).
+//! - [`text`]: FastWAM's umT5 text encoder, its tokenizer wrapper and text-embedding caches.
 //! - [`commands`]: one module per `robust-wam` subcommand.
 //! - [`util`]: small shared helpers (atomic writes, hashing, progress).
 
@@ -17,5 +18,6 @@ pub mod hub;
 pub mod nn;
 pub mod targets;
 pub mod teacher;
+pub mod text;
 pub mod util;
 pub mod wam;

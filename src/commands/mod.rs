@@ -1,10 +1,10 @@
 //! One module per `robust-wam` subcommand; [`Cli`] is the clap entry point.
 
-pub mod parity;
-
 use clap::{Parser, Subcommand};
 
+pub mod encode_text;
 pub mod extract_targets;
+pub mod parity;
 
 /// Post-train video World-Action Models with Robust-WAM.
 #[derive(Debug, Parser)]
@@ -18,6 +18,8 @@ pub struct Cli {
 enum Command {
     /// Run the frozen DINOv3 teacher over a LeRobot dataset and write its CLS targets.
     ExtractTargets(extract_targets::ExtractTargetsArgs),
+    /// Embed task strings with FastWAM's umT5 text encoder into the reference's cache format.
+    EncodeText(encode_text::EncodeTextArgs),
     /// Post-train a WAM with L_WAM + λ_align·L_align (not yet built).
     Finetune,
     /// Write a pruned inference checkpoint without teacher or alignment head (not yet built).
@@ -31,6 +33,7 @@ impl Cli {
     pub fn run(self) -> anyhow::Result<()> {
         match self.command {
             Command::ExtractTargets(args) => extract_targets::run(args).map(|_| ()),
+            Command::EncodeText(args) => encode_text::run(args).map(|_| ()),
             Command::Finetune => anyhow::bail!(
                 "`finetune` is not yet built: it lands with the Robust-WAM post-training issue"
             ),
