@@ -47,23 +47,12 @@ pub struct Teacher {
     weights_sha256: String,
 }
 
-/// sha256 hex digest of a file, streamed.
+/// sha256 hex digest of a file, streamed ([`crate::util::sha256_file`] with the teacher's error).
 pub fn sha256_file(path: &Path) -> Result<String, TeacherError> {
-    let io = |source| TeacherError::Io {
+    crate::util::sha256_file(path).map_err(|source| TeacherError::Io {
         path: path.into(),
         source,
-    };
-    let mut f = std::fs::File::open(path).map_err(io)?;
-    let mut h = Sha256::new();
-    let mut buf = vec![0u8; 1 << 20];
-    loop {
-        let n = f.read(&mut buf).map_err(io)?;
-        if n == 0 {
-            break;
-        }
-        h.update(&buf[..n]);
-    }
-    Ok(h.finalize().iter().map(|b| format!("{b:02x}")).collect())
+    })
 }
 
 impl Teacher {
