@@ -8,6 +8,8 @@
 //! - [`targets`]: the on-disk format of extracted teacher targets (shards + manifest).
 //! - [`nn`]: small differentiable building blocks (norms, RoPE, attention, embeddings).
 //! - [`wam`]: the WorldActionModel abstraction, flow matching, and one folder per family (FastWAM).
+//! - [`robust`]: the Robust-WAM method (queries, τ map, alignment head and loss, ablations).
+//! - [`train`]: the trainer, optimiser with savable state, schedule, run directory, metrics.
 //! - [`commands`]: one module per `robust-wam` subcommand.
 //! - [`util`]: small shared helpers (atomic writes, hashing, progress).
 
@@ -15,7 +17,9 @@ pub mod commands;
 pub mod data;
 pub mod hub;
 pub mod nn;
+pub mod robust;
 pub mod targets;
 pub mod teacher;
+pub mod train;
 pub mod util;
 pub mod wam;

@@ -8,6 +8,7 @@ use std::path::PathBuf;
 use anyhow::Context;
 use clap::Args;
 
+use crate::robust::fixture::ROBUST_CASES;
 use crate::wam::fastwam::fixture::{run_case, CASES};
 
 /// Arguments of `robust-wam parity`.
@@ -16,7 +17,8 @@ pub struct ParityArgs {
     /// Fixture directory (holds `fastwam_weights.safetensors`, `<case>.json`, `<case>.safetensors`).
     #[arg(long)]
     pub fixture_dir: PathBuf,
-    /// Case: mot_forward, training_loss, action_sampling, vae_encode; `all` runs every built case.
+    /// Case: mot_forward, training_loss, action_sampling, vae_encode, robust_training_loss,
+    /// robust_ablation_no_temporal_pe; `all` runs every built case.
     #[arg(long)]
     pub case: String,
     /// atol = rtol.
@@ -30,14 +32,19 @@ pub struct ParityArgs {
 /// Run the command.
 pub fn run(args: ParityArgs) -> anyhow::Result<()> {
     let cases: Vec<&str> = if args.case == "all" {
-        CASES.to_vec()
+        CASES.iter().chain(ROBUST_CASES).copied().collect()
     } else {
         vec![args.case.as_str()]
     };
     let mut failed = vec![];
     for case in cases {
-        let res = run_case(&args.fixture_dir, case, args.tolerance)
-            .with_context(|| format!("parity case `{case}` in {}", args.fixture_dir.display()))?;
+        let res = if ROBUST_CASES.contains(&case) {
+            crate::robust::fixture::run_case(&args.fixture_dir, case, args.tolerance)
+                .map_err(anyhow::Error::from)
+        } else {
+            run_case(&args.fixture_dir, case, args.tolerance).map_err(anyhow::Error::from)
+        }
+        .with_context(|| format!("parity case `{case}` in {}", args.fixture_dir.display()))?;
         println!("case {case} (tolerance {:.0e}):", args.tolerance);
         println!(
             "  {:<52} {:>8} {:>11} {:>11}  ok",

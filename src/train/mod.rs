@@ -1,0 +1,3 @@
+//! Training: the optimiser with savable state and its schedule ([`optim`]).
+
+pub mod optim;
