@@ -1,0 +1,239 @@
+//! The run directory (lerobot's layout):
+//!
+//! ```text
+//! RUN/
+//!   config.yaml                  the resolved config, written before training starts
+//!   metrics.jsonl                one JSON object per logged step
+//!   loss_curve.png               the loss curves, redrawn at each checkpoint
+//!   checkpoints/
+//!     000006/
+//!       model.safetensors        the WAM's trainable tensors (its own key names) + robust_wam.*
+//!       training_state/
+//!         optimizer.safetensors  AdamW step, m and v per parameter
+//!         state.json             step, seed, RNG scheme, data position, schedule
+//!     last -> 000006             symlink to the newest complete checkpoint
+//! ```
+//!
+//! Every file is written atomically; a checkpoint is assembled in `checkpoints/.NNNNNN.partial/`
+//! and renamed into place, then `last` is swapped by renaming a new symlink over it. A kill at
+//! any point leaves the previous checkpoint and `last` intact.
+
+use std::collections::{BTreeMap, HashMap};
+use std::fs;
+use std::path::{Path, PathBuf};
+
+use candle_core::{Device, Tensor};
+use serde::{Deserialize, Serialize};
+
+use super::optim::AdamW;
+use super::TrainError;
+use crate::util::atomic_write;
+
+/// How to treat an existing run directory.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum RunMode {
+    /// The directory must not exist yet (or be empty).
+    Fresh,
+    /// Continue from `checkpoints/last`.
+    Resume,
+    /// Delete whatever is there and start again.
+    Overwrite,
+}
+
+/// What a checkpoint's `training_state/state.json` holds.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct TrainingState {
+    /// Optimiser steps done.
+    pub step: u64,
+    /// The run's seed.
+    pub seed: u64,
+    /// How each micro-batch's RNG is derived (the RNG "state" is a pure function of seed and
+    /// position, so nothing else needs saving).
+    pub rng: String,
+    /// Micro-batches consumed (the data position).
+    pub data_position: u64,
+    /// Peak learning rate, warm-up steps, total steps, floor ratio.
+    pub schedule: (f64, u64, u64, f64),
+    /// The WAM family.
+    pub family: String,
+}
+
+/// A run directory.
+#[derive(Debug, Clone)]
+pub struct RunDir {
+    root: PathBuf,
+}
+
+fn io_err(path: &Path) -> impl FnOnce(std::io::Error) -> TrainError + '_ {
+    move |source| TrainError::Io {
+        path: path.display().to_string(),
+        source,
+    }
+}
+
+impl RunDir {
+    /// Open `root` for a run. `Fresh` refuses a non-empty directory; `Resume` needs a
+    /// `checkpoints/last`; `Overwrite` removes the directory first. Returns the run dir and,
+    /// for `Resume`, the checkpoint to continue from.
+    pub fn open(root: &Path, mode: RunMode) -> Result<(Self, Option<PathBuf>), TrainError> {
+        let non_empty = root.exists() && fs::read_dir(root).map_err(io_err(root))?.next().is_some();
+        let run = RunDir {
+            root: root.to_path_buf(),
+        };
+        let resume_from = match mode {
+            RunMode::Fresh if non_empty => {
+                return Err(TrainError::Exists(root.display().to_string()));
+            }
+            RunMode::Overwrite if root.exists() => {
+                fs::remove_dir_all(root).map_err(io_err(root))?;
+                None
+            }
+            RunMode::Resume => Some(run.last_checkpoint().ok_or_else(|| {
+                TrainError::NoCheckpoint(root.join("checkpoints/last").display().to_string())
+            })?),
+            _ => None,
+        };
+        fs::create_dir_all(root.join("checkpoints")).map_err(io_err(root))?;
+        Ok((run, resume_from))
+    }
+
+    /// The run directory.
+    pub fn root(&self) -> &Path {
+        &self.root
+    }
+
+    /// `RUN/metrics.jsonl`.
+    pub fn metrics_path(&self) -> PathBuf {
+        self.root.join("metrics.jsonl")
+    }
+
+    /// Write the resolved config (`config.yaml`).
+    pub fn write_config(&self, yaml: &str) -> Result<(), TrainError> {
+        let p = self.root.join("config.yaml");
+        atomic_write(&p, yaml.as_bytes()).map_err(io_err(&p))
+    }
+
+    /// Append one JSON line to `metrics.jsonl`.
+    pub fn append_metrics(&self, line: &serde_json::Value) -> Result<(), TrainError> {
+        use std::io::Write;
+        let p = self.metrics_path();
+        let mut f = fs::OpenOptions::new()
+            .create(true)
+            .append(true)
+            .open(&p)
+            .map_err(io_err(&p))?;
+        writeln!(f, "{line}").map_err(io_err(&p))
+    }
+
+    /// Drop metric lines of steps after `step` (those a killed run logged past its last
+    /// checkpoint), so a resumed run's file is one consistent history.
+    pub fn truncate_metrics(&self, step: u64) -> Result<(), TrainError> {
+        let p = self.metrics_path();
+        let Ok(text) = fs::read_to_string(&p) else {
+            return Ok(());
+        };
+        let kept: String = text
+            .lines()
+            .filter(|l| {
+                serde_json::from_str::<serde_json::Value>(l)
+                    .ok()
+                    .and_then(|v| v["step"].as_u64())
+                    .is_some_and(|s| s <= step)
+            })
+            .map(|l| format!("{l}\n"))
+            .collect();
+        atomic_write(&p, kept.as_bytes()).map_err(io_err(&p))
+    }
+
+    /// The metric lines logged so far.
+    pub fn read_metrics(&self) -> Vec<serde_json::Value> {
+        fs::read_to_string(self.metrics_path())
+            .unwrap_or_default()
+            .lines()
+            .filter_map(|l| serde_json::from_str(l).ok())
+            .collect()
+    }
+
+    /// The checkpoint `checkpoints/last` points at, if there is one.
+    pub fn last_checkpoint(&self) -> Option<PathBuf> {
+        let last = self.root.join("checkpoints").join("last");
+        let target = fs::read_link(&last).ok()?;
+        let dir = self.root.join("checkpoints").join(target);
+        dir.join("model.safetensors").exists().then_some(dir)
+    }
+
+    /// Write `checkpoints/<step>/` (model tensors + training state) and point `last` at it.
+    pub fn save_checkpoint(
+        &self,
+        step: u64,
+        model: &BTreeMap<String, Tensor>,
+        opt: &AdamW,
+        state: &TrainingState,
+    ) -> Result<PathBuf, TrainError> {
+        let ck = self.root.join("checkpoints");
+        let name = format!("{step:06}");
+        let tmp = ck.join(format!(".{name}.partial"));
+        if tmp.exists() {
+            fs::remove_dir_all(&tmp).map_err(io_err(&tmp))?;
+        }
+        fs::create_dir_all(tmp.join("training_state")).map_err(io_err(&tmp))?;
+        let m: HashMap<String, Tensor> = model.clone().into_iter().collect();
+        candle_core::safetensors::save(&m, tmp.join("model.safetensors"))?;
+        opt.save(&tmp.join("training_state/optimizer.safetensors"))?;
+        let js = serde_json::to_vec_pretty(state).expect("state serialises");
+        let sp = tmp.join("training_state/state.json");
+        atomic_write(&sp, &js).map_err(io_err(&sp))?;
+        for f in [
+            tmp.join("model.safetensors"),
+            tmp.join("training_state/optimizer.safetensors"),
+        ] {
+            fs::File::open(&f)
+                .and_then(|f| f.sync_all())
+                .map_err(io_err(&f))?;
+        }
+        let dst = ck.join(&name);
+        if dst.exists() {
+            fs::remove_dir_all(&dst).map_err(io_err(&dst))?;
+        }
+        fs::rename(&tmp, &dst).map_err(io_err(&dst))?;
+        let link_tmp = ck.join(".last.partial");
+        let _ = fs::remove_file(&link_tmp);
+        #[cfg(unix)]
+        std::os::unix::fs::symlink(&name, &link_tmp).map_err(io_err(&link_tmp))?;
+        #[cfg(not(unix))]
+        compile_error!("the run directory's `last` pointer needs symlinks (unix)");
+        fs::rename(&link_tmp, ck.join("last")).map_err(io_err(&ck))?;
+        Ok(dst)
+    }
+}
+
+/// A checkpoint read back.
+pub struct LoadedCheckpoint {
+    /// `model.safetensors`.
+    pub model: BTreeMap<String, Tensor>,
+    /// `training_state/optimizer.safetensors`.
+    pub optimizer: HashMap<String, Tensor>,
+    /// `training_state/state.json`.
+    pub state: TrainingState,
+}
+
+/// Read a checkpoint directory written by [`RunDir::save_checkpoint`].
+pub fn load_checkpoint(dir: &Path, device: &Device) -> Result<LoadedCheckpoint, TrainError> {
+    let mp = dir.join("model.safetensors");
+    let model = candle_core::safetensors::load(&mp, device)
+        .map_err(|e| TrainError::Checkpoint(format!("{}: {e}", mp.display())))?
+        .into_iter()
+        .collect();
+    let op = dir.join("training_state/optimizer.safetensors");
+    let optimizer = candle_core::safetensors::load(&op, device)
+        .map_err(|e| TrainError::Checkpoint(format!("{}: {e}", op.display())))?;
+    let sp = dir.join("training_state/state.json");
+    let text = fs::read_to_string(&sp).map_err(io_err(&sp))?;
+    let state = serde_json::from_str(&text)
+        .map_err(|e| TrainError::Checkpoint(format!("{}: {e}", sp.display())))?;
+    Ok(LoadedCheckpoint {
+        model,
+        optimizer,
+        state,
+    })
+}

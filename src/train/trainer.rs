@@ -1,0 +1,372 @@
+//! The training loop. It talks to the [`WorldActionModel`] abstraction and the Robust-WAM
+//! stage only; batches come from a [`BatchSource`] (the dataset pipeline, or fixed tensors in
+//! tests).
+//!
+//! Reproducibility: the draws (noise, flow times) of micro-batch `i` (0-indexed over the whole
+//! run, i = step·grad_accum + micro) come from `StdRng::seed_from_u64(splitmix64(seed ⊕ i))`,
+//! and a source must return the same batch for the same `i`. The RNG "state" and the data
+//! position are therefore the single number `i`, saved with each checkpoint, and a resumed run
+//! takes exactly the steps an uninterrupted one would.
+
+use std::time::Instant;
+
+use candle_core::backprop::GradStore;
+use candle_core::{Tensor, Var};
+use rand::rngs::StdRng;
+use rand::SeedableRng;
+
+use super::optim::{clip_grad_norm, grad_norm, AdamW, CosineSchedule};
+use super::run::{load_checkpoint, RunDir, TrainingState};
+use super::TrainError;
+use crate::robust::{scalar_f64, RobustConfig, RobustParams};
+use crate::util::{Progress, ProgressMode};
+use crate::wam::WorldActionModel;
+
+/// Where batches come from.
+pub trait BatchSource<M: WorldActionModel> {
+    /// Micro-batch `index` (deterministic in `index`): the model batch and the targets
+    /// `[B, K, d_z]` (None when the run has no queries).
+    fn get(&mut self, index: u64) -> Result<(M::Batch, Option<Tensor>), TrainError>;
+}
+
+/// The loop's settings.
+#[derive(Debug, Clone)]
+pub struct LoopConfig {
+    /// Total optimiser steps (the schedule's length).
+    pub steps: u64,
+    /// Micro-batches per optimiser step (gradients are averaged).
+    pub grad_accum: u64,
+    /// The run's seed.
+    pub seed: u64,
+    /// Write a metrics line every this many steps (and the last).
+    pub log_every: u64,
+    /// Write a checkpoint every this many steps (and the last).
+    pub save_every: u64,
+    /// Stop (after saving) once this many steps are done, before `steps` (a time budget).
+    pub stop_after: Option<u64>,
+    /// Progress display.
+    pub progress: ProgressMode,
+}
+
+/// One optimiser step's numbers.
+#[derive(Debug, Clone, PartialEq)]
+pub struct StepMetrics {
+    /// 1-indexed step number (steps done after this one).
+    pub step: u64,
+    /// Total loss (mean over micro-batches).
+    pub loss: f64,
+    /// λ-weighted video loss.
+    pub loss_video: f64,
+    /// λ-weighted action loss.
+    pub loss_action: f64,
+    /// Unweighted L_align (0 for the baseline).
+    pub loss_align: f64,
+    /// Mean cosine over batch and queries (0 for the baseline).
+    pub cos_mean: f64,
+    /// Learning rate used.
+    pub lr: f64,
+    /// Gradient norm before clipping.
+    pub grad_norm: f64,
+    /// Seconds for the step (compute).
+    pub step_s: f64,
+    /// Seconds waiting for data.
+    pub data_s: f64,
+}
+
+impl StepMetrics {
+    /// As a metrics.jsonl object.
+    pub fn json(&self) -> serde_json::Value {
+        serde_json::json!({
+            "step": self.step, "loss": self.loss, "loss_video": self.loss_video,
+            "loss_action": self.loss_action, "loss_align": self.loss_align,
+            "cos_mean": self.cos_mean, "lr": self.lr, "grad_norm": self.grad_norm,
+            "step_s": self.step_s, "data_s": self.data_s,
+        })
+    }
+
+    /// The compact log line.
+    pub fn line(&self) -> String {
+        format!(
+            "step:{} loss:{:.4} vid:{:.4} act:{:.4} align:{:.4} cos:{:.3} lr:{:.2e} grdn:{:.3} updt_s:{:.3} data_s:{:.3}",
+            self.step,
+            self.loss,
+            self.loss_video,
+            self.loss_action,
+            self.loss_align,
+            self.cos_mean,
+            self.lr,
+            self.grad_norm,
+            self.step_s,
+            self.data_s
+        )
+    }
+}
+
+/// splitmix64: the per-micro-batch seed.
+pub fn splitmix64(x: u64) -> u64 {
+    let mut z = x.wrapping_add(0x9E37_79B9_7F4A_7C15);
+    z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
+    z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
+    z ^ (z >> 31)
+}
+
+/// The RNG of micro-batch `index`.
+pub fn micro_rng(seed: u64, index: u64) -> StdRng {
+    StdRng::seed_from_u64(splitmix64(seed ^ index))
+}
+
+/// The trainer: a model, the Robust-WAM parameters, the optimiser and the run directory.
+pub struct Trainer<'a, M: WorldActionModel> {
+    /// The WAM.
+    pub model: &'a M,
+    /// The method's settings.
+    pub robust: RobustConfig,
+    /// Queries and head (None for the baseline).
+    pub params: Option<RobustParams>,
+    /// AdamW over the model's and the method's parameters.
+    pub opt: AdamW,
+    /// The schedule.
+    pub schedule: CosineSchedule,
+    /// The loop settings.
+    pub cfg: LoopConfig,
+    /// The run directory.
+    pub run: RunDir,
+    /// Optimiser steps done.
+    pub step: u64,
+}
+
+impl<'a, M: WorldActionModel> Trainer<'a, M> {
+    /// Every trained tensor with its checkpoint key: the model's, then `robust_wam.*`.
+    pub fn all_vars(model: &M, params: Option<&RobustParams>) -> Vec<(String, Var)> {
+        let mut v = model.trainable_vars();
+        if let Some(p) = params {
+            v.extend(p.named_vars());
+        }
+        v
+    }
+
+    /// A trainer at step 0 (or at `resume`'s checkpoint: the model's and the method's tensors,
+    /// the optimiser's moments and the step are restored from it).
+    pub fn new(
+        model: &'a M,
+        robust: RobustConfig,
+        params: Option<RobustParams>,
+        optim: super::optim::OptimConfig,
+        cfg: LoopConfig,
+        run: RunDir,
+        resume: Option<&std::path::Path>,
+    ) -> Result<Self, TrainError> {
+        let vars = Self::all_vars(model, params.as_ref());
+        let schedule = CosineSchedule::new(&optim, cfg.steps);
+        let mut opt = AdamW::new(vars.clone(), optim)?;
+        let mut step = 0;
+        if let Some(dir) = resume {
+            let dev = vars
+                .first()
+                .map(|(_, v)| v.device().clone())
+                .unwrap_or(candle_core::Device::Cpu);
+            let ck = load_checkpoint(dir, &dev)?;
+            for (k, v) in &vars {
+                let t = ck.model.get(k).ok_or_else(|| {
+                    TrainError::Checkpoint(format!(
+                        "{}: lacks `{k}` (was it written by a run with another config?)",
+                        dir.display()
+                    ))
+                })?;
+                if t.dims() != v.dims() {
+                    return Err(TrainError::Checkpoint(format!(
+                        "{}: `{k}` is {:?}, the model has {:?}",
+                        dir.display(),
+                        t.dims(),
+                        v.dims()
+                    )));
+                }
+                v.set(&t.to_dtype(v.dtype())?)?;
+            }
+            opt.load_state(ck.optimizer, &dir.display().to_string())?;
+            if ck.state.seed != cfg.seed || ck.state.schedule.2 != cfg.steps {
+                return Err(TrainError::Checkpoint(format!(
+                    "{}: written with seed {} / steps {}, the config says seed {} / steps {}; \
+                     resume with the run's own config",
+                    dir.display(),
+                    ck.state.seed,
+                    ck.state.schedule.2,
+                    cfg.seed,
+                    cfg.steps
+                )));
+            }
+            step = ck.state.step;
+            run.truncate_metrics(step)?;
+        }
+        Ok(Self {
+            model,
+            robust,
+            params,
+            opt,
+            schedule,
+            cfg,
+            run,
+            step,
+        })
+    }
+
+    fn state(&self) -> TrainingState {
+        TrainingState {
+            step: self.step,
+            seed: self.cfg.seed,
+            rng: "StdRng::seed_from_u64(splitmix64(seed ^ i)), i = step*grad_accum + micro".into(),
+            data_position: self.step * self.cfg.grad_accum,
+            schedule: (
+                self.schedule.lr,
+                self.schedule.warmup,
+                self.schedule.total,
+                self.schedule.min_ratio,
+            ),
+            family: self.model.family().to_string(),
+        }
+    }
+
+    /// Write `checkpoints/<step>/` now.
+    pub fn save(&self) -> Result<std::path::PathBuf, TrainError> {
+        let tensors = Self::all_vars(self.model, self.params.as_ref())
+            .into_iter()
+            .map(|(k, v)| (k, v.as_tensor().detach()))
+            .collect();
+        self.run
+            .save_checkpoint(self.step, &tensors, &self.opt, &self.state())
+    }
+
+    /// One optimiser step (grad_accum micro-batches, averaged gradients, clip, AdamW).
+    pub fn train_step(&mut self, src: &mut dyn BatchSource<M>) -> Result<StepMetrics, TrainError> {
+        let vars = Self::all_vars(self.model, self.params.as_ref());
+        let n = self.cfg.grad_accum.max(1);
+        let mut grads: Option<GradStore> = None;
+        let (mut loss, mut lv, mut la, mut lal, mut cos) = (0.0, 0.0, 0.0, 0.0, 0.0);
+        let mut data_s = 0.0;
+        let t0 = Instant::now();
+        for micro in 0..n {
+            let index = self.step * n + micro;
+            let td = Instant::now();
+            let (batch, targets) = src.get(index)?;
+            data_s += td.elapsed().as_secs_f64();
+            let draws = self
+                .model
+                .draw(&batch, &mut micro_rng(self.cfg.seed, index))?;
+            let s = crate::robust::training_step(
+                self.model,
+                &self.robust,
+                self.params.as_ref(),
+                &batch,
+                &draws,
+                targets.as_ref(),
+            )?;
+            let total = scalar_f64(&s.loss_total)?;
+            let v = s.stream_f64("video").unwrap_or(0.0);
+            let a = s.stream_f64("action").unwrap_or(0.0);
+            let al = match &s.loss_align {
+                Some(t) => scalar_f64(t)?,
+                None => 0.0,
+            };
+            if !(total.is_finite() && v.is_finite() && a.is_finite() && al.is_finite()) {
+                return Err(TrainError::NonFinite {
+                    step: self.step + 1,
+                    micro,
+                    components: format!(
+                        "loss_total {total}, loss_video {v}, loss_action {a}, loss_align {al}"
+                    ),
+                });
+            }
+            loss += total / n as f64;
+            lv += v / n as f64;
+            la += a / n as f64;
+            lal += al / n as f64;
+            if let Some(c) = &s.cos {
+                cos += scalar_f64(&c.mean_all()?)? / n as f64;
+            }
+            let mut g = s.grads;
+            if n > 1 {
+                for (_, var) in &vars {
+                    if let Some(x) = g.remove(var.as_tensor()) {
+                        g.insert(var.as_tensor(), (x / n as f64)?);
+                    }
+                }
+            }
+            grads = Some(match grads.take() {
+                None => g,
+                Some(mut acc) => {
+                    for (_, var) in &vars {
+                        if let Some(x) = g.get(var.as_tensor()) {
+                            let sum = match acc.get(var.as_tensor()) {
+                                Some(y) => (y + x)?,
+                                None => x.clone(),
+                            };
+                            acc.insert(var.as_tensor(), sum);
+                        }
+                    }
+                    acc
+                }
+            });
+        }
+        let mut grads = grads.expect("at least one micro-batch");
+        let gn = match self.opt.config().grad_clip {
+            Some(c) => clip_grad_norm(&mut grads, &vars, c)?,
+            None => grad_norm(&grads, &vars)?,
+        };
+        if !gn.is_finite() {
+            return Err(TrainError::NonFinite {
+                step: self.step + 1,
+                micro: n - 1,
+                components: format!("grad_norm {gn} (losses were finite: loss_total {loss})"),
+            });
+        }
+        let lr = self.schedule.lr_at(self.step);
+        self.opt.step(&grads, lr)?;
+        self.step += 1;
+        Ok(StepMetrics {
+            step: self.step,
+            loss,
+            loss_video: lv,
+            loss_action: la,
+            loss_align: lal,
+            cos_mean: cos,
+            lr,
+            grad_norm: gn,
+            step_s: t0.elapsed().as_secs_f64() - data_s,
+            data_s,
+        })
+    }
+
+    /// Train until `steps` (or `stop_after`) steps are done; logs, checkpoints and the
+    /// loss-curve PNG go into the run directory. Returns the metrics of the steps run here.
+    pub fn fit(&mut self, src: &mut dyn BatchSource<M>) -> Result<Vec<StepMetrics>, TrainError> {
+        let end = self
+            .cfg
+            .stop_after
+            .map_or(self.cfg.steps, |s| s.min(self.cfg.steps));
+        let mut prog = Progress::new(
+            "finetune",
+            "steps",
+            self.cfg.steps,
+            self.step,
+            self.cfg.progress,
+        );
+        let mut out = vec![];
+        while self.step < end {
+            let m = self.train_step(src)?;
+            prog.inc(1);
+            let last = self.step == end;
+            if self.step.is_multiple_of(self.cfg.log_every.max(1)) || last {
+                self.run.append_metrics(&m.json())?;
+                prog.println(&m.line());
+            }
+            if self.step.is_multiple_of(self.cfg.save_every.max(1)) || last {
+                let dir = self.save()?;
+                let _ = super::plot::write_loss_curve(&self.run);
+                prog.println(&format!("saved {}", dir.display()));
+            }
+            out.push(m);
+        }
+        prog.finish();
+        Ok(out)
+    }
+}
