@@ -1,6 +1,7 @@
 //! Training: the optimiser with savable state and its schedule ([`optim`]), the run directory
 //! and checkpoints ([`run`]), the loop ([`trainer`]) and the loss-curve plot ([`plot`]).
 
+pub mod config;
 pub mod optim;
 pub mod plot;
 pub mod run;

@@ -1,0 +1,47 @@
+# Robust-WAM on FastWAM-LIBERO at real scale (shared/fastwam/ARCHITECTURE.md §0, §11):
+# 2 cameras (agentview + wrist) at 224×224 side by side, L = 32 actions, 33 frames at
+# action_video_freq_ratio 4, umT5-xxl text cache; the paper's K = T_f × C = 8 × 2 = 16 queries
+# at τ_j = 4j (Δ = 4) and DINOv3 ViT-B/16 targets (d_z = 768). FastWAM's recipe: AdamW lr 1e-4,
+# betas (0.9, 0.95), wd 1e-2, cosine with 5 % warm-up and a 1 % floor, clip 1.0, bf16, batch 16.
+name: robust_fastwam_libero
+model:
+  family: fastwam
+  config: configs/fastwam_libero.yaml
+  checkpoint: checkpoints/fastwam_libero/step_final.pt
+  vae: checkpoints/Wan2.2-TI2V-5B/Wan2.2_VAE.pth
+  dtype: bf16
+data:
+  dataset: data/libero_lerobot
+  targets: runs/targets/libero
+  action_key: action
+  state_key: observation.state
+  video_cameras: [observation.images.image, observation.images.wrist_image]
+  image_size: [224, 224]
+  action_video_freq_ratio: 4
+  text:
+    kind: umt5_cache
+    dir: data/libero_lerobot/text_embeds
+robust:
+  t_f: 8
+  cameras: [observation.images.image, observation.images.wrist_image]
+  frame_stride: 4
+  d_z: 768
+  lambda_align: 0.1
+  ablation: none
+optim:
+  lr: 1.0e-4
+  betas: [0.9, 0.95]
+  weight_decay: 1.0e-2
+  warmup_ratio: 0.05
+  min_lr_ratio: 0.01
+  grad_clip: 1.0
+train:
+  batch_size: 16
+  grad_accum: 1
+  steps: 30000
+  seed: 42
+  log_every: 50
+  save_every: 2000
+  eval_every: 0
+  output_dir: runs/robust_fastwam_libero
+  device: cuda

@@ -1,0 +1,46 @@
+# Robust-WAM on FastWAM-RoboTwin at real scale: 3 cameras (head + two wrists), so the paper's
+# K = T_f × C = 8 × 3 = 24 queries at τ_j = 4j (Δ = 4), DINOv3 ViT-B/16 targets (d_z = 768),
+# FastWAM's optimiser recipe. The RoboTwin model config (configs/fastwam_robotwin.yaml: 14-d
+# bimanual actions and state) belongs to the FastWAM family and is not shipped yet.
+name: robust_fastwam_robotwin
+model:
+  family: fastwam
+  config: configs/fastwam_robotwin.yaml
+  checkpoint: checkpoints/fastwam_robotwin/step_final.pt
+  vae: checkpoints/Wan2.2-TI2V-5B/Wan2.2_VAE.pth
+  dtype: bf16
+data:
+  dataset: data/robotwin_lerobot
+  targets: runs/targets/robotwin
+  action_key: action
+  state_key: observation.state
+  video_cameras: [observation.images.cam_high, observation.images.cam_left_wrist, observation.images.cam_right_wrist]
+  image_size: [224, 224]
+  action_video_freq_ratio: 4
+  text:
+    kind: umt5_cache
+    dir: data/robotwin_lerobot/text_embeds
+robust:
+  t_f: 8
+  cameras: [observation.images.cam_high, observation.images.cam_left_wrist, observation.images.cam_right_wrist]
+  frame_stride: 4
+  d_z: 768
+  lambda_align: 0.1
+  ablation: none
+optim:
+  lr: 1.0e-4
+  betas: [0.9, 0.95]
+  weight_decay: 1.0e-2
+  warmup_ratio: 0.05
+  min_lr_ratio: 0.01
+  grad_clip: 1.0
+train:
+  batch_size: 16
+  grad_accum: 1
+  steps: 30000
+  seed: 42
+  log_every: 50
+  save_every: 2000
+  eval_every: 0
+  output_dir: runs/robust_fastwam_robotwin
+  device: cuda

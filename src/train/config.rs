@@ -1,0 +1,686 @@
+//! The finetune config (`configs/robust_*.yaml`): serde with `deny_unknown_fields` so a typo is
+//! an error, defaults for the FastWAM recipe, `--set key.path=value` overrides, and two
+//! validation steps before any heavy work: [`FinetuneConfig::validate`] (the config alone) and
+//! [`FinetuneConfig::validate_against`] (the dataset, the targets and the model's dims).
+
+use std::path::{Path, PathBuf};
+
+use serde::{Deserialize, Serialize};
+
+use super::optim::OptimConfig;
+use crate::robust::RobustConfig;
+
+/// Errors of config loading and validation; each names the key.
+#[derive(Debug, thiserror::Error)]
+pub enum ConfigError {
+    /// The file could not be read.
+    #[error("{path}: {source}")]
+    Io {
+        /// The file.
+        path: String,
+        /// The cause.
+        source: std::io::Error,
+    },
+    /// The YAML does not parse or does not fit the schema (unknown key, wrong type).
+    #[error("{path}: {msg}")]
+    Parse {
+        /// The file.
+        path: String,
+        /// serde's message (names the key and line).
+        msg: String,
+    },
+    /// A `--set` override is malformed or names no key.
+    #[error("--set {arg}: {msg}")]
+    Override {
+        /// The override as given.
+        arg: String,
+        /// What is wrong.
+        msg: String,
+    },
+    /// A value is invalid or two facts disagree.
+    #[error("config key `{key}`: {msg}")]
+    Invalid {
+        /// The key (dotted path).
+        key: String,
+        /// What is wrong and how to fix it.
+        msg: String,
+    },
+}
+
+fn invalid(key: &str, msg: impl Into<String>) -> ConfigError {
+    ConfigError::Invalid {
+        key: key.to_string(),
+        msg: msg.into(),
+    }
+}
+
+fn d_family() -> String {
+    "fastwam".into()
+}
+fn d_dtype() -> String {
+    "f32".into()
+}
+fn d_action_key() -> String {
+    "action".into()
+}
+fn d_state_key() -> String {
+    "observation.state".into()
+}
+fn d_ratio() -> usize {
+    4
+}
+fn d_one() -> u64 {
+    1
+}
+fn d_device() -> String {
+    "cpu".into()
+}
+fn d_log() -> u64 {
+    10
+}
+fn d_save() -> u64 {
+    1000
+}
+
+/// `model:` — the WAM and its weights.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ModelSection {
+    /// The WAM family (`fastwam`).
+    #[serde(default = "d_family")]
+    pub family: String,
+    /// The family's model config (FastWAM: a JSON with `video_dit_config`, `action_dit_config`,
+    /// `proprio_dim`, …).
+    pub config: PathBuf,
+    /// Base checkpoint (`.pt` payload or safetensors); `null` = seeded random init (debug
+    /// configs only).
+    #[serde(default)]
+    pub checkpoint: Option<PathBuf>,
+    /// Seed of the random init when `checkpoint` is null.
+    #[serde(default)]
+    pub init_seed: u64,
+    /// The video VAE weights (turns frames into latents).
+    #[serde(default)]
+    pub vae: Option<PathBuf>,
+    /// Training dtype: `f32` or `bf16`.
+    #[serde(default = "d_dtype")]
+    pub dtype: String,
+}
+
+/// How the text context is made (`text: {kind: stand_in}` or
+/// `text: {kind: umt5_cache, dir: DIR}`).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(tag = "kind", rename_all = "snake_case", deny_unknown_fields)]
+pub enum TextSource {
+    /// A deterministic stand-in per task string (seeded by the SHA-256 of the prompt), for
+    /// datasets without umT5 embeddings. Named as such in the saved config.
+    StandIn,
+    /// The reference's precomputed umT5 cache (`scripts/precompute_text_embeds.py`).
+    Umt5Cache {
+        /// The cache directory.
+        dir: PathBuf,
+    },
+}
+
+/// `data:` — the dataset, the targets and the sample windows.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct DataSection {
+    /// LeRobot dataset root.
+    pub dataset: PathBuf,
+    /// `extract-targets` output directory.
+    pub targets: PathBuf,
+    /// Action column.
+    #[serde(default = "d_action_key")]
+    pub action_key: String,
+    /// Proprio column.
+    #[serde(default = "d_state_key")]
+    pub state_key: String,
+    /// Cameras of the video stream, concatenated side by side in this order.
+    pub video_cameras: Vec<String>,
+    /// `[height, width]` each camera is resized to.
+    pub image_size: [usize; 2],
+    /// Actions per video frame (`action_video_freq_ratio`, FastWAM: 4).
+    #[serde(default = "d_ratio")]
+    pub action_video_freq_ratio: usize,
+    /// The text context.
+    pub text: TextSource,
+}
+
+/// `train:` — the loop.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct TrainSection {
+    /// Samples per micro-batch.
+    pub batch_size: usize,
+    /// Micro-batches per optimiser step.
+    #[serde(default = "d_one")]
+    pub grad_accum: u64,
+    /// Optimiser steps.
+    pub steps: u64,
+    /// The run's seed (data order, draws, query init).
+    #[serde(default)]
+    pub seed: u64,
+    /// Metrics line interval (steps).
+    #[serde(default = "d_log")]
+    pub log_every: u64,
+    /// Checkpoint interval (steps).
+    #[serde(default = "d_save")]
+    pub save_every: u64,
+    /// Evaluation interval (steps; 0 = none).
+    #[serde(default)]
+    pub eval_every: u64,
+    /// The run directory.
+    pub output_dir: PathBuf,
+    /// `cpu`, `cuda`, `cuda:N`, `metal`.
+    #[serde(default = "d_device")]
+    pub device: String,
+}
+
+/// A whole finetune config.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct FinetuneConfig {
+    /// The config's name (shown in logs).
+    pub name: String,
+    /// The WAM.
+    pub model: ModelSection,
+    /// Data.
+    pub data: DataSection,
+    /// The Robust-WAM method.
+    pub robust: RobustConfig,
+    /// AdamW and the schedule.
+    #[serde(default)]
+    pub optim: OptimConfig,
+    /// The loop.
+    pub train: TrainSection,
+}
+
+/// Facts about the dataset, the targets and the model that the config must agree with.
+#[derive(Debug, Clone, PartialEq)]
+pub struct DataFacts {
+    /// Camera keys of the dataset.
+    pub dataset_cameras: Vec<String>,
+    /// The dataset's fingerprint.
+    pub dataset_fingerprint: String,
+    /// Numeric columns with their widths.
+    pub columns: Vec<(String, usize)>,
+    /// Cameras in the targets' manifest.
+    pub target_cameras: Vec<String>,
+    /// The dataset fingerprint recorded in the targets' manifest.
+    pub target_fingerprint: String,
+    /// Teacher width in the manifest.
+    pub target_dim: usize,
+    /// Frame stride of the stored targets.
+    pub target_stride: usize,
+    /// The model's action dimension.
+    pub model_action_dim: usize,
+    /// The model's proprio dimension.
+    pub model_proprio_dim: usize,
+    /// The model's action horizon L.
+    pub model_horizon: usize,
+}
+
+impl DataFacts {
+    /// Gather the facts from an opened dataset, an opened targets directory (None for the
+    /// baseline) and the model's widths. Computes the dataset fingerprint (reads `meta/`).
+    pub fn gather(
+        dataset: &crate::data::LeRobotDataset,
+        targets: Option<&crate::targets::Targets>,
+        model_action_dim: usize,
+        model_proprio_dim: usize,
+        model_horizon: usize,
+    ) -> Result<Self, ConfigError> {
+        let fingerprint = dataset
+            .fingerprint()
+            .map_err(|e| invalid("data.dataset", e.to_string()))?;
+        let columns = dataset
+            .numeric_keys()
+            .into_iter()
+            .filter_map(|k| dataset.feature(&k).map(|f| (k.clone(), f.dim())))
+            .collect();
+        let (target_cameras, target_fingerprint, target_dim, target_stride) = match targets {
+            Some(t) => {
+                let p = &t.manifest().provenance;
+                (
+                    p.cameras.clone(),
+                    p.dataset.fingerprint.clone(),
+                    p.teacher.hidden_size,
+                    p.frame_stride,
+                )
+            }
+            None => (vec![], String::new(), 0, 0),
+        };
+        Ok(Self {
+            dataset_cameras: dataset.camera_keys(),
+            dataset_fingerprint: fingerprint,
+            columns,
+            target_cameras,
+            target_fingerprint,
+            target_dim,
+            target_stride,
+            model_action_dim,
+            model_proprio_dim,
+            model_horizon,
+        })
+    }
+}
+
+/// Set `path = value` in a YAML tree; `value` is parsed as YAML (`3`, `0.1`, `true`, `[a, b]`,
+/// `null`, strings). Every key on the path but the last must exist.
+pub fn apply_override(root: &mut serde_yaml::Value, arg: &str) -> Result<(), ConfigError> {
+    let err = |msg: String| ConfigError::Override {
+        arg: arg.to_string(),
+        msg,
+    };
+    let (path, value) = arg
+        .split_once('=')
+        .ok_or_else(|| err("expected key.path=value".into()))?;
+    let value: serde_yaml::Value =
+        serde_yaml::from_str(value).map_err(|e| err(format!("value is not YAML: {e}")))?;
+    let keys: Vec<&str> = path.split('.').collect();
+    let mut node = root;
+    for (i, k) in keys.iter().enumerate() {
+        let map = node
+            .as_mapping_mut()
+            .ok_or_else(|| err(format!("`{}` is not a section", keys[..i].join("."))))?;
+        let key = serde_yaml::Value::String(k.to_string());
+        if i + 1 == keys.len() {
+            map.insert(key, value);
+            return Ok(());
+        }
+        if !map.contains_key(&key) {
+            let known: Vec<String> = map
+                .keys()
+                .filter_map(|k| k.as_str().map(String::from))
+                .collect();
+            return Err(err(format!(
+                "no section `{}`; known here: {known:?}",
+                keys[..=i].join(".")
+            )));
+        }
+        node = map.get_mut(&key).expect("checked");
+    }
+    Err(err("empty key".into()))
+}
+
+impl FinetuneConfig {
+    /// Parse a YAML file and apply `--set` overrides (unknown keys are errors).
+    pub fn load(path: &Path, overrides: &[String]) -> Result<Self, ConfigError> {
+        let text = std::fs::read_to_string(path).map_err(|source| ConfigError::Io {
+            path: path.display().to_string(),
+            source,
+        })?;
+        Self::from_yaml(&text, overrides, &path.display().to_string())
+    }
+
+    /// Parse YAML text (`origin` names it in errors) and apply overrides.
+    pub fn from_yaml(text: &str, overrides: &[String], origin: &str) -> Result<Self, ConfigError> {
+        let mut v: serde_yaml::Value =
+            serde_yaml::from_str(text).map_err(|e| ConfigError::Parse {
+                path: origin.into(),
+                msg: e.to_string(),
+            })?;
+        for o in overrides {
+            apply_override(&mut v, o)?;
+        }
+        serde_yaml::from_value(v).map_err(|e| ConfigError::Parse {
+            path: origin.into(),
+            msg: if overrides.is_empty() {
+                e.to_string()
+            } else {
+                format!("{e} (after --set {})", overrides.join(" "))
+            },
+        })
+    }
+
+    /// The resolved config as YAML (what the run directory saves).
+    pub fn to_yaml(&self) -> String {
+        serde_yaml::to_string(self).expect("config serialises")
+    }
+
+    /// Checks of the config alone.
+    pub fn validate(&self) -> Result<(), ConfigError> {
+        if self.model.family != "fastwam" {
+            return Err(invalid(
+                "model.family",
+                format!(
+                    "unknown family `{}`; known: [\"fastwam\"]",
+                    self.model.family
+                ),
+            ));
+        }
+        if !matches!(self.model.dtype.as_str(), "f32" | "bf16") {
+            return Err(invalid(
+                "model.dtype",
+                format!("`{}`: use f32 or bf16", self.model.dtype),
+            ));
+        }
+        self.robust.validate().map_err(|e| match e {
+            crate::robust::RobustError::Config { key, msg } => invalid(key, msg),
+            other => invalid("robust", other.to_string()),
+        })?;
+        self.optim.validate().map_err(|e| match e {
+            super::optim::OptimError::Config { key, msg } => invalid(key, msg),
+            other => invalid("optim", other.to_string()),
+        })?;
+        let t = &self.train;
+        if t.batch_size == 0 {
+            return Err(invalid("train.batch_size", "must be ≥ 1"));
+        }
+        if t.grad_accum == 0 {
+            return Err(invalid("train.grad_accum", "must be ≥ 1"));
+        }
+        if t.steps == 0 {
+            return Err(invalid("train.steps", "must be ≥ 1"));
+        }
+        if t.save_every == 0 || t.log_every == 0 {
+            return Err(invalid(
+                if t.save_every == 0 {
+                    "train.save_every"
+                } else {
+                    "train.log_every"
+                },
+                "must be ≥ 1",
+            ));
+        }
+        let d = &self.data;
+        if d.video_cameras.is_empty() {
+            return Err(invalid("data.video_cameras", "list at least one camera"));
+        }
+        if d.image_size[0] == 0 || d.image_size[1] == 0 {
+            return Err(invalid("data.image_size", "both sides must be ≥ 1"));
+        }
+        if d.action_video_freq_ratio == 0 {
+            return Err(invalid("data.action_video_freq_ratio", "must be ≥ 1"));
+        }
+        Ok(())
+    }
+
+    /// Cross-checks with the dataset, the targets and the model: the queries' cameras are in
+    /// the dataset and in the targets (K = T_f × C targets per sample), the targets were
+    /// extracted from this dataset, d_z is the teacher's width, Δ is a multiple of the targets'
+    /// stride, the action/proprio columns exist with the model's widths.
+    pub fn validate_against(&self, f: &DataFacts) -> Result<(), ConfigError> {
+        let r = &self.robust;
+        for c in r.cameras.iter().chain(&self.data.video_cameras) {
+            if !f.dataset_cameras.contains(c) {
+                return Err(invalid(
+                    if r.cameras.contains(c) {
+                        "robust.cameras"
+                    } else {
+                        "data.video_cameras"
+                    },
+                    format!(
+                        "camera `{c}` is not in the dataset; its cameras: {:?}",
+                        f.dataset_cameras
+                    ),
+                ));
+            }
+        }
+        if r.num_queries() > 0 {
+            for c in &r.cameras {
+                if !f.target_cameras.contains(c) {
+                    return Err(invalid(
+                        "robust.cameras",
+                        format!(
+                            "K = T_f × C = {} × {} needs targets of camera `{c}`, but the \
+                             targets in {} hold {:?}; re-run extract-targets with that camera",
+                            r.t_f,
+                            r.num_cameras(),
+                            self.data.targets.display(),
+                            f.target_cameras
+                        ),
+                    ));
+                }
+            }
+            if f.target_fingerprint != f.dataset_fingerprint {
+                return Err(invalid(
+                    "data.targets",
+                    format!(
+                        "the targets in {} were extracted from another dataset (fingerprint {} \
+                         vs {} for {}); re-run extract-targets on this dataset",
+                        self.data.targets.display(),
+                        short(&f.target_fingerprint),
+                        short(&f.dataset_fingerprint),
+                        self.data.dataset.display()
+                    ),
+                ));
+            }
+            if r.d_z != f.target_dim {
+                return Err(invalid(
+                    "robust.d_z",
+                    format!(
+                        "{} but the targets' teacher has width {}; set robust.d_z: {}",
+                        r.d_z, f.target_dim, f.target_dim
+                    ),
+                ));
+            }
+            if f.target_stride == 0 || !r.frame_stride.is_multiple_of(f.target_stride) {
+                return Err(invalid(
+                    "robust.frame_stride",
+                    format!(
+                        "Δ = {} is not a multiple of the targets' frame stride {}; frames \
+                         t + j·Δ would have no stored target",
+                        r.frame_stride, f.target_stride
+                    ),
+                ));
+            }
+        }
+        let col = |key: &str, want: usize, cfg_key: &str, what: &str| match f
+            .columns
+            .iter()
+            .find(|(k, _)| k == key)
+        {
+            None => Err(invalid(
+                cfg_key,
+                format!(
+                    "column `{key}` is not in the dataset; numeric columns: {:?}",
+                    f.columns.iter().map(|c| &c.0).collect::<Vec<_>>()
+                ),
+            )),
+            Some((_, d)) if *d != want => Err(invalid(
+                cfg_key,
+                format!("column `{key}` has width {d}, the model's {what} is {want}"),
+            )),
+            _ => Ok(()),
+        };
+        col(
+            &self.data.action_key,
+            f.model_action_dim,
+            "data.action_key",
+            "action_dim",
+        )?;
+        col(
+            &self.data.state_key,
+            f.model_proprio_dim,
+            "data.state_key",
+            "proprio_dim",
+        )?;
+        if !f
+            .model_horizon
+            .is_multiple_of(self.data.action_video_freq_ratio)
+        {
+            return Err(invalid(
+                "data.action_video_freq_ratio",
+                format!(
+                    "the action horizon L = {} is not a multiple of {}",
+                    f.model_horizon, self.data.action_video_freq_ratio
+                ),
+            ));
+        }
+        Ok(())
+    }
+}
+
+fn short(s: &str) -> &str {
+    &s[..s.len().min(12)]
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    const TINY: &str = include_str!("../../configs/robust_tiny.yaml");
+
+    fn facts() -> DataFacts {
+        DataFacts {
+            dataset_cameras: vec![
+                "observation.images.corner".into(),
+                "observation.images.gripper".into(),
+            ],
+            dataset_fingerprint: "abc".into(),
+            columns: vec![("action".into(), 4), ("observation.state".into(), 18)],
+            target_cameras: vec![
+                "observation.images.corner".into(),
+                "observation.images.gripper".into(),
+            ],
+            target_fingerprint: "abc".into(),
+            target_dim: 16,
+            target_stride: 1,
+            model_action_dim: 4,
+            model_proprio_dim: 18,
+            model_horizon: 8,
+        }
+    }
+
+    fn tiny(over: &[&str]) -> Result<FinetuneConfig, ConfigError> {
+        let o: Vec<String> = over.iter().map(|s| s.to_string()).collect();
+        FinetuneConfig::from_yaml(TINY, &o, "robust_tiny.yaml")
+    }
+
+    #[test]
+    fn shipped_configs_parse_and_validate() {
+        for (name, text, k) in [
+            ("tiny", TINY, 8),
+            (
+                "libero",
+                include_str!("../../configs/robust_fastwam_libero.yaml"),
+                16,
+            ),
+            (
+                "robotwin",
+                include_str!("../../configs/robust_fastwam_robotwin.yaml"),
+                24,
+            ),
+        ] {
+            let c = FinetuneConfig::from_yaml(text, &[], name).unwrap();
+            c.validate().unwrap();
+            assert_eq!(c.robust.num_queries(), k, "{name}");
+            // the resolved config round-trips
+            let again = FinetuneConfig::from_yaml(&c.to_yaml(), &[], name).unwrap();
+            assert_eq!(c, again);
+        }
+        tiny(&[]).unwrap().validate_against(&facts()).unwrap();
+    }
+
+    #[test]
+    fn facts_of_the_committed_dataset() {
+        let root =
+            Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/datasets/mw-v30-image");
+        let ds = crate::data::LeRobotDataset::open(&root).unwrap();
+        let f = DataFacts::gather(&ds, None, 4, 18, 8).unwrap();
+        assert_eq!(f.dataset_cameras, facts().dataset_cameras);
+        assert!(f.columns.contains(&("action".to_string(), 4)));
+        assert!(f.columns.contains(&("observation.state".to_string(), 18)));
+        // the baseline needs no targets; the method does
+        tiny(&["robust.ablation=baseline"])
+            .unwrap()
+            .validate_against(&f)
+            .unwrap();
+        let e = tiny(&[])
+            .unwrap()
+            .validate_against(&f)
+            .unwrap_err()
+            .to_string();
+        assert!(
+            e.contains("robust.cameras") && e.contains("extract-targets"),
+            "{e}"
+        );
+        let e = tiny(&["robust.cameras=[observation.images.top]"])
+            .unwrap()
+            .validate_against(&f)
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("not in the dataset"), "{e}");
+    }
+
+    #[test]
+    fn unknown_keys_are_errors() {
+        let e = FinetuneConfig::from_yaml(&TINY.replace("batch_size", "batch_sise"), &[], "x.yaml")
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("batch_sise") && e.contains("x.yaml"), "{e}");
+        let e = tiny(&["robust.lamda_align=0.2"]).unwrap_err().to_string();
+        assert!(e.contains("lamda_align"), "{e}");
+    }
+
+    #[test]
+    fn overrides_set_values_and_name_bad_paths() {
+        let c = tiny(&[
+            "robust.lambda_align=0.25",
+            "train.steps=7",
+            "robust.ablation=baseline",
+        ])
+        .unwrap();
+        assert_eq!(c.robust.lambda_align, 0.25);
+        assert_eq!(c.train.steps, 7);
+        assert_eq!(c.robust.num_queries(), 0);
+        let e = tiny(&["nosuch.x=1"]).unwrap_err().to_string();
+        assert!(e.contains("no section `nosuch`"), "{e}");
+        let e = tiny(&["train.steps"]).unwrap_err().to_string();
+        assert!(e.contains("key.path=value"), "{e}");
+    }
+
+    #[test]
+    fn cross_checks_name_the_key() {
+        let c = tiny(&[]).unwrap();
+        let mut f = facts();
+        f.target_cameras.pop();
+        let e = c.validate_against(&f).unwrap_err().to_string();
+        assert!(
+            e.contains("robust.cameras") && e.contains("K = T_f × C = 4 × 2"),
+            "{e}"
+        );
+        let mut f = facts();
+        f.target_fingerprint = "zzz".into();
+        let e = c.validate_against(&f).unwrap_err().to_string();
+        assert!(
+            e.contains("data.targets") && e.contains("another dataset"),
+            "{e}"
+        );
+        let mut f = facts();
+        f.target_dim = 768;
+        let e = c.validate_against(&f).unwrap_err().to_string();
+        assert!(e.contains("robust.d_z") && e.contains("768"), "{e}");
+        let mut f = facts();
+        f.target_stride = 4;
+        let e = c.validate_against(&f).unwrap_err().to_string();
+        assert!(e.contains("robust.frame_stride"), "{e}");
+        let mut f = facts();
+        f.model_action_dim = 7;
+        let e = c.validate_against(&f).unwrap_err().to_string();
+        assert!(
+            e.contains("data.action_key") && e.contains("width 4"),
+            "{e}"
+        );
+        // the baseline needs no targets
+        let b = tiny(&["robust.ablation=baseline"]).unwrap();
+        let mut f = facts();
+        f.target_cameras.clear();
+        f.target_fingerprint = "zzz".into();
+        b.validate_against(&f).unwrap();
+        let e = tiny(&["train.batch_size=0"])
+            .unwrap()
+            .validate()
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("train.batch_size"), "{e}");
+        let e = tiny(&["optim.lr=-1"])
+            .unwrap()
+            .validate()
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("optim.lr"), "{e}");
+    }
+}
