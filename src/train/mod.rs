@@ -2,6 +2,7 @@
 //! and checkpoints ([`run`]), the loop ([`trainer`]) and the loss-curve plot ([`plot`]).
 
 pub mod config;
+pub mod data;
 pub mod optim;
 pub mod plot;
 pub mod run;
