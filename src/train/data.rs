@@ -231,9 +231,8 @@ impl LeRobotSource {
             .targets
             .as_ref()
             .ok_or_else(|| data_err("the run has queries but no targets directory"))?;
-        if !self.target_cache.contains_key(&ep) {
-            let e = tg.episode(ep, &Device::Cpu).map_err(data_err)?;
-            self.target_cache.insert(ep, e);
+        if let std::collections::hash_map::Entry::Vacant(slot) = self.target_cache.entry(ep) {
+            slot.insert(tg.episode(ep, &Device::Cpu).map_err(data_err)?);
         }
         let cams = &tg.manifest().provenance.cameras;
         let e = &self.target_cache[&ep];
