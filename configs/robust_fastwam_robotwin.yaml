@@ -9,6 +9,12 @@ model:
   checkpoint: checkpoints/fastwam_robotwin/step_final.pt
   vae: checkpoints/Wan2.2-TI2V-5B/Wan2.2_VAE.pth
   dtype: bf16
+  vae_config:
+    dim: 160
+    z_dim: 48
+    dim_mult: [1, 2, 4, 4]
+    num_res_blocks: 2
+    temperal_downsample: [false, true, true]
 data:
   dataset: data/robotwin_lerobot
   targets: runs/targets/robotwin

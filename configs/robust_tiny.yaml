@@ -1,6 +1,8 @@
 # Tiny CPU debug config: the committed MetaWorld dataset (64×64 PNG frames, 2 cameras, 4-d
 # actions, 18-d state), a random-initialised tiny FastWAM (configs/robust_tiny_model.yaml),
 # the fixture's tiny Wan2.2 VAE, and a deterministic text stand-in per task string.
+# Targets: `robust-wam extract-targets --dataset tests/fixtures/datasets/mw-v30-image
+#   --teacher tests/fixtures/dinov3/tiny_a --out runs/targets/mw-v30-image` (tiny DINOv3, d_z = 64).
 # K = T_f × C = 4 × 2 = 8 queries at τ = 2, 4, 6, 8 of the L = 8 action steps.
 name: robust_tiny
 model:
@@ -9,6 +11,12 @@ model:
   checkpoint: null
   init_seed: 0
   vae: tests/fixtures/fastwam/vae_encode.safetensors
+  vae_config:
+    dim: 8
+    z_dim: 48
+    dim_mult: [1, 2, 4, 4]
+    num_res_blocks: 2
+    temperal_downsample: [false, true, true]
   dtype: f32
 data:
   dataset: tests/fixtures/datasets/mw-v30-image
@@ -21,11 +29,12 @@ data:
   action_video_freq_ratio: 1
   text:
     kind: stand_in
+  text_len: 8
 robust:
   t_f: 4
   cameras: [observation.images.corner, observation.images.gripper]
   frame_stride: 2
-  d_z: 16
+  d_z: 64
   lambda_align: 0.1
   ablation: none
   query_init_std: 0.02

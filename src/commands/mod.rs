@@ -5,6 +5,7 @@ pub mod parity;
 use clap::{Parser, Subcommand};
 
 pub mod extract_targets;
+pub mod finetune;
 
 /// Post-train video World-Action Models with Robust-WAM.
 #[derive(Debug, Parser)]
@@ -18,8 +19,8 @@ pub struct Cli {
 enum Command {
     /// Run the frozen DINOv3 teacher over a LeRobot dataset and write its CLS targets.
     ExtractTargets(extract_targets::ExtractTargetsArgs),
-    /// Post-train a WAM with L_WAM + λ_align·L_align (not yet built).
-    Finetune,
+    /// Post-train a WAM with L_WAM + λ_align·L_align (or an ablation); exact --resume.
+    Finetune(finetune::FinetuneArgs),
     /// Write a pruned inference checkpoint without teacher or alignment head (not yet built).
     Export,
     /// Compare our model against a reference fixture case; exits non-zero above the tolerance.
@@ -31,9 +32,7 @@ impl Cli {
     pub fn run(self) -> anyhow::Result<()> {
         match self.command {
             Command::ExtractTargets(args) => extract_targets::run(args).map(|_| ()),
-            Command::Finetune => anyhow::bail!(
-                "`finetune` is not yet built: it lands with the Robust-WAM post-training issue"
-            ),
+            Command::Finetune(args) => finetune::run(args),
             Command::Export => anyhow::bail!(
                 "`export` is not yet built: it lands with the Robust-WAM post-training issue"
             ),

@@ -69,6 +69,9 @@ fn d_state_key() -> String {
 fn d_ratio() -> usize {
     4
 }
+fn d_text_len() -> usize {
+    128
+}
 fn d_one() -> u64 {
     1
 }
@@ -102,6 +105,10 @@ pub struct ModelSection {
     /// The video VAE weights (turns frames into latents).
     #[serde(default)]
     pub vae: Option<PathBuf>,
+    /// The VAE's architecture (Wan2.2 VAE: dim 160, z_dim 48, dim_mult [1, 2, 4, 4], 2 res
+    /// blocks, temporal downsampling [false, true, true]).
+    #[serde(default)]
+    pub vae_config: Option<crate::wam::fastwam::vae::VaeConfig>,
     /// Training dtype: `f32` or `bf16`.
     #[serde(default = "d_dtype")]
     pub dtype: String,
@@ -145,6 +152,9 @@ pub struct DataSection {
     pub action_video_freq_ratio: usize,
     /// The text context.
     pub text: TextSource,
+    /// Text tokens per sample (the reference's umT5 cache: 128).
+    #[serde(default = "d_text_len")]
+    pub text_len: usize,
 }
 
 /// `train:` — the loop.
@@ -536,7 +546,7 @@ mod tests {
                 "observation.images.gripper".into(),
             ],
             target_fingerprint: "abc".into(),
-            target_dim: 16,
+            target_dim: 64,
             target_stride: 1,
             model_action_dim: 4,
             model_proprio_dim: 18,

@@ -1,0 +1,185 @@
+//! `robust-wam finetune --config configs/X.yaml [--set key=value ...] [--resume | --overwrite]`:
+//! post-train a WAM with L_WAM + λ_align·L_align (or a Table-5 ablation). Validates the config
+//! against the dataset, the targets and the model before loading any weights, writes the
+//! resolved config into the run directory, then trains (see `docs/finetune.md`).
+
+use std::collections::HashMap;
+use std::path::PathBuf;
+
+use anyhow::{bail, Context};
+use candle_core::{DType, Device, Tensor};
+use clap::Args;
+
+use crate::data::LeRobotDataset;
+use crate::robust::RobustParams;
+use crate::targets::Targets;
+use crate::train::config::{DataFacts, FinetuneConfig, TextSource};
+use crate::train::data::{LeRobotSource, SourceSpec};
+use crate::train::run::{RunDir, RunMode};
+use crate::train::trainer::{LoopConfig, Trainer};
+use crate::util::{parse_device, ProgressMode};
+use crate::wam::fastwam::config::FastWamConfig;
+use crate::wam::fastwam::vae::WanVaeEncoder;
+use crate::wam::fastwam::FastWam;
+use crate::wam::WorldActionModel;
+
+/// Arguments of `robust-wam finetune`.
+#[derive(Debug, Args)]
+pub struct FinetuneArgs {
+    /// The finetune config (YAML).
+    #[arg(long)]
+    pub config: PathBuf,
+    /// Override a config value: `--set robust.lambda_align=0.2` (repeatable).
+    #[arg(long = "set", value_name = "KEY=VALUE")]
+    pub set: Vec<String>,
+    /// Continue the run in `train.output_dir` from `checkpoints/last`.
+    #[arg(long, conflicts_with = "overwrite")]
+    pub resume: bool,
+    /// Delete `train.output_dir` and start again.
+    #[arg(long)]
+    pub overwrite: bool,
+    /// Stop after this many steps in total (a time budget; resume later with --resume).
+    #[arg(long)]
+    pub stop_after: Option<u64>,
+    /// Progress display: auto (bar on a terminal, lines otherwise), bar, lines, none.
+    #[arg(long, default_value = "auto")]
+    pub progress: String,
+}
+
+/// Run the command.
+pub fn run(args: FinetuneArgs) -> anyhow::Result<()> {
+    let cfg = FinetuneConfig::load(&args.config, &args.set)?;
+    cfg.validate()?;
+    let progress = match args.progress.as_str() {
+        "auto" => ProgressMode::Auto,
+        "bar" => ProgressMode::Bar,
+        "lines" => ProgressMode::Lines,
+        "none" => ProgressMode::None,
+        o => bail!("--progress {o}: use auto, bar, lines or none"),
+    };
+    if let TextSource::Umt5Cache { dir } = &cfg.data.text {
+        bail!(
+            "data.text: the umT5 cache reader ({}) is not built yet; use `text: {{kind: stand_in}}` \
+             (a deterministic stand-in per task string)",
+            dir.display()
+        );
+    }
+    let device = parse_device(&cfg.train.device)?;
+    let dtype = if cfg.model.dtype == "bf16" {
+        DType::BF16
+    } else {
+        DType::F32
+    };
+    let mtext = std::fs::read_to_string(&cfg.model.config)
+        .with_context(|| format!("model.config {}", cfg.model.config.display()))?;
+    let mcfg: FastWamConfig = serde_yaml::from_str(&mtext)
+        .with_context(|| format!("model.config {}", cfg.model.config.display()))?;
+    let ds = LeRobotDataset::open(&cfg.data.dataset)
+        .with_context(|| format!("data.dataset {}", cfg.data.dataset.display()))?;
+    let targets = if cfg.robust.num_queries() > 0 {
+        Some(
+            Targets::open(&cfg.data.targets, false)
+                .with_context(|| format!("data.targets {}", cfg.data.targets.display()))?,
+        )
+    } else {
+        None
+    };
+    let facts = DataFacts::gather(
+        &ds,
+        targets.as_ref(),
+        mcfg.action_dit_config.action_dim,
+        mcfg.proprio_dim,
+        mcfg.action_horizon,
+    )?;
+    cfg.validate_against(&facts)?;
+    let mode = if args.resume {
+        RunMode::Resume
+    } else if args.overwrite {
+        RunMode::Overwrite
+    } else {
+        RunMode::Fresh
+    };
+    let (run, resume) = RunDir::open(&cfg.train.output_dir, mode)?;
+    let model = match &cfg.model.checkpoint {
+        Some(p) => FastWam::load(&mcfg, p, &device, dtype)
+            .with_context(|| format!("model.checkpoint {}", p.display()))?,
+        None => FastWam::random(&mcfg, cfg.model.init_seed, &device, dtype)?,
+    };
+    let vae_path = cfg
+        .model
+        .vae
+        .as_ref()
+        .context("model.vae: the VAE weights are needed to encode frames")?;
+    let vae_cfg = cfg
+        .model
+        .vae_config
+        .as_ref()
+        .context("model.vae_config: the VAE architecture is needed")?;
+    let raw = candle_core::safetensors::load(vae_path, &Device::Cpu)
+        .with_context(|| format!("model.vae {}", vae_path.display()))?;
+    let has_prefix = raw.keys().any(|k| k.starts_with("model."));
+    let w: HashMap<String, Tensor> = raw
+        .into_iter()
+        .filter(|(k, _)| !has_prefix || k.starts_with("model."))
+        .collect();
+    let vae = WanVaeEncoder::from_tensors(vae_cfg, w, &vae_path.display().to_string(), &device)?;
+    let params = (cfg.robust.num_queries() > 0)
+        .then(|| RobustParams::init(&cfg.robust, model.action_width(), cfg.train.seed, &device))
+        .transpose()?;
+    run.write_config(&cfg.to_yaml())?;
+    let spec = SourceSpec {
+        batch_size: cfg.train.batch_size,
+        horizon: model.action_horizon(),
+        ratio: cfg.data.action_video_freq_ratio,
+        video_cameras: cfg.data.video_cameras.clone(),
+        image_size: cfg.data.image_size,
+        action_key: cfg.data.action_key.clone(),
+        state_key: cfg.data.state_key.clone(),
+        text_len: cfg.data.text_len,
+        text_dim: mcfg.video_dit_config.text_dim,
+        seed: cfg.train.seed,
+    };
+    let mut src = LeRobotSource::new(ds, targets, cfg.robust.clone(), vae, spec, device)?;
+    let lc = LoopConfig {
+        steps: cfg.train.steps,
+        grad_accum: cfg.train.grad_accum,
+        seed: cfg.train.seed,
+        log_every: cfg.train.log_every,
+        save_every: cfg.train.save_every,
+        stop_after: args.stop_after,
+        progress,
+    };
+    let root = run.root().to_path_buf();
+    let mut t = Trainer::new(
+        &model,
+        cfg.robust.clone(),
+        params,
+        cfg.optim.clone(),
+        lc,
+        run,
+        resume.as_deref(),
+    )?;
+    eprintln!(
+        "finetune {}: {} ({}), K = {}, λ_align = {}, steps {}..{}, run dir {}",
+        cfg.name,
+        model.family(),
+        cfg.model
+            .checkpoint
+            .as_ref()
+            .map_or("random init".to_string(), |p| p.display().to_string()),
+        cfg.robust.num_queries(),
+        cfg.robust.effective_lambda(),
+        t.step,
+        cfg.train.steps,
+        root.display()
+    );
+    t.fit(&mut src)?;
+    println!("run: {}", root.display());
+    println!(
+        "last checkpoint: {}",
+        root.join("checkpoints/last").display()
+    );
+    println!("metrics: {}", root.join("metrics.jsonl").display());
+    println!("loss curve: {}", root.join("loss_curve.png").display());
+    Ok(())
+}
