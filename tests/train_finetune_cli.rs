@@ -1,0 +1,99 @@
+//! `robust-wam finetune` end to end on the committed dataset: extract-targets with the tiny
+//! DINOv3 → finetune (tiny config, the full method) run twice: straight through, and stopped
+//! after 2 steps then `--resume`d; the two metrics.jsonl files hold the same losses, bit for
+//! bit. Also: a second fresh run into the same directory is refused.
+
+use std::path::Path;
+use std::process::Command;
+
+fn bin() -> Command {
+    let mut c = Command::new(env!("CARGO_BIN_EXE_robust-wam"));
+    c.current_dir(env!("CARGO_MANIFEST_DIR"));
+    c
+}
+
+fn finetune(targets: &Path, out: &Path, extra: &[&str]) -> std::process::Output {
+    let mut c = bin();
+    c.args([
+        "finetune",
+        "--config",
+        "configs/robust_tiny.yaml",
+        "--progress",
+        "none",
+    ]);
+    for s in [
+        format!("data.targets={}", targets.display()),
+        format!("train.output_dir={}", out.display()),
+        "train.steps=4".into(),
+        "train.log_every=1".into(),
+        "train.save_every=2".into(),
+    ] {
+        c.args(["--set", &s]);
+    }
+    c.args(extra);
+    c.output().unwrap()
+}
+
+fn losses(run: &Path) -> Vec<(u64, u64)> {
+    std::fs::read_to_string(run.join("metrics.jsonl"))
+        .unwrap()
+        .lines()
+        .map(|l| {
+            let v: serde_json::Value = serde_json::from_str(l).unwrap();
+            (
+                v["step"].as_u64().unwrap(),
+                v["loss"].as_f64().unwrap().to_bits(),
+            )
+        })
+        .collect()
+}
+
+#[test]
+fn finetune_resume_matches_uninterrupted_run() {
+    let tmp = tempfile::tempdir().unwrap();
+    let tg = tmp.path().join("targets");
+    let o = bin()
+        .args([
+            "extract-targets",
+            "--dataset",
+            "tests/fixtures/datasets/mw-v30-image",
+            "--teacher",
+            "tests/fixtures/dinov3/tiny_a",
+            "--out",
+        ])
+        .arg(&tg)
+        .output()
+        .unwrap();
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let a = tmp.path().join("a");
+    let o = finetune(&tg, &a, &[]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let b = tmp.path().join("b");
+    let o = finetune(&tg, &b, &["--stop-after", "2"]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    assert_eq!(losses(&b).len(), 2);
+    let o = finetune(&tg, &b, &[]);
+    assert!(!o.status.success());
+    let e = String::from_utf8_lossy(&o.stderr);
+    assert!(e.contains("--resume"), "{e}");
+    let o = finetune(&tg, &b, &["--resume"]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let la = losses(&a);
+    assert_eq!(la.len(), 4);
+    assert_eq!(la, losses(&b));
+    let cfg = std::fs::read_to_string(a.join("config.yaml")).unwrap();
+    assert!(
+        cfg.contains("kind: stand_in") && cfg.contains("t_f: 4"),
+        "{cfg}"
+    );
+    assert!(a.join("loss_curve.png").exists());
+    let m: serde_json::Value = serde_json::from_str(
+        std::fs::read_to_string(a.join("metrics.jsonl"))
+            .unwrap()
+            .lines()
+            .next()
+            .unwrap(),
+    )
+    .unwrap();
+    assert!(m["loss_align"].as_f64().unwrap() > 0.0);
+}
