@@ -96,4 +96,37 @@ fn finetune_resume_matches_uninterrupted_run() {
     )
     .unwrap();
     assert!(m["loss_align"].as_f64().unwrap() > 0.0);
+    // export: the WAM + queries, no head, no training state
+    let ex = tmp.path().join("export");
+    let o = bin()
+        .args(["export", "--checkpoint"])
+        .arg(a.join("checkpoints/last"))
+        .arg("--out")
+        .arg(&ex)
+        .output()
+        .unwrap();
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let so = String::from_utf8_lossy(&o.stdout);
+    assert!(so.contains("dropped robust_wam.align_head.weight"), "{so}");
+    let t = candle_core::safetensors::load(ex.join("model.safetensors"), &candle_core::Device::Cpu)
+        .unwrap();
+    assert_eq!(t["robust_wam.queries"].dims(), [8, 32]);
+    assert!(!t.contains_key("robust_wam.align_head.weight"));
+    assert_eq!(t.len(), 140);
+    let meta: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(ex.join("robust_wam.json")).unwrap())
+            .unwrap();
+    assert_eq!(
+        meta["positions"],
+        serde_json::json!([1.0, 1.0, 3.0, 3.0, 5.0, 5.0, 7.0, 7.0])
+    );
+    // refuses to overwrite an export
+    let o = bin()
+        .args(["export", "--checkpoint"])
+        .arg(a.join("checkpoints/last"))
+        .arg("--out")
+        .arg(&ex)
+        .output()
+        .unwrap();
+    assert!(!o.status.success());
 }

@@ -4,6 +4,7 @@ pub mod parity;
 
 use clap::{Parser, Subcommand};
 
+pub mod export;
 pub mod extract_targets;
 pub mod finetune;
 
@@ -21,8 +22,8 @@ enum Command {
     ExtractTargets(extract_targets::ExtractTargetsArgs),
     /// Post-train a WAM with L_WAM + λ_align·L_align (or an ablation); exact --resume.
     Finetune(finetune::FinetuneArgs),
-    /// Write a pruned inference checkpoint without teacher or alignment head (not yet built).
-    Export,
+    /// Write the inference checkpoint: the WAM + queries, without the alignment head or training state.
+    Export(export::ExportArgs),
     /// Compare our model against a reference fixture case; exits non-zero above the tolerance.
     Parity(parity::ParityArgs),
 }
@@ -33,9 +34,7 @@ impl Cli {
         match self.command {
             Command::ExtractTargets(args) => extract_targets::run(args).map(|_| ()),
             Command::Finetune(args) => finetune::run(args),
-            Command::Export => anyhow::bail!(
-                "`export` is not yet built: it lands with the Robust-WAM post-training issue"
-            ),
+            Command::Export(args) => export::run(args),
             Command::Parity(args) => parity::run(args),
         }
     }
