@@ -9,6 +9,8 @@
 //! - [`nn`]: small differentiable building blocks (norms, RoPE, attention, embeddings).
 //! - [`wam`]: the WorldActionModel abstraction, flow matching, and one folder per family (FastWAM).
 //! - [`text`]: FastWAM's umT5 text encoder, its tokenizer wrapper and text-embedding caches.
+//! - [`robust`]: the Robust-WAM method (queries, τ map, alignment head and loss, ablations).
+//! - [`train`]: the trainer, optimiser with savable state, schedule, run directory, metrics.
 //! - [`commands`]: one module per `robust-wam` subcommand.
 //! - [`util`]: small shared helpers (atomic writes, hashing, progress).
 
@@ -16,8 +18,10 @@ pub mod commands;
 pub mod data;
 pub mod hub;
 pub mod nn;
+pub mod robust;
 pub mod targets;
 pub mod teacher;
 pub mod text;
+pub mod train;
 pub mod util;
 pub mod wam;

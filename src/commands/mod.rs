@@ -3,7 +3,9 @@
 use clap::{Parser, Subcommand};
 
 pub mod encode_text;
+pub mod export;
 pub mod extract_targets;
+pub mod finetune;
 pub mod parity;
 
 /// Post-train video World-Action Models with Robust-WAM.
@@ -20,10 +22,10 @@ enum Command {
     ExtractTargets(extract_targets::ExtractTargetsArgs),
     /// Embed task strings with FastWAM's umT5 text encoder into the reference's cache format.
     EncodeText(encode_text::EncodeTextArgs),
-    /// Post-train a WAM with L_WAM + λ_align·L_align (not yet built).
-    Finetune,
-    /// Write a pruned inference checkpoint without teacher or alignment head (not yet built).
-    Export,
+    /// Post-train a WAM with L_WAM + λ_align·L_align (or an ablation); exact --resume.
+    Finetune(finetune::FinetuneArgs),
+    /// Write the inference checkpoint: the WAM + queries, without the alignment head or training state.
+    Export(export::ExportArgs),
     /// Compare our model against a reference fixture case; exits non-zero above the tolerance.
     Parity(parity::ParityArgs),
 }
@@ -34,12 +36,8 @@ impl Cli {
         match self.command {
             Command::ExtractTargets(args) => extract_targets::run(args).map(|_| ()),
             Command::EncodeText(args) => encode_text::run(args).map(|_| ()),
-            Command::Finetune => anyhow::bail!(
-                "`finetune` is not yet built: it lands with the Robust-WAM post-training issue"
-            ),
-            Command::Export => anyhow::bail!(
-                "`export` is not yet built: it lands with the Robust-WAM post-training issue"
-            ),
+            Command::Finetune(args) => finetune::run(args),
+            Command::Export(args) => export::run(args),
             Command::Parity(args) => parity::run(args),
         }
     }

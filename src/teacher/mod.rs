@@ -19,11 +19,9 @@ pub mod dinov3;
 pub mod error;
 pub mod preprocess;
 
-use std::io::Read;
 use std::path::Path;
 
 use candle_core::{DType, Device, Tensor};
-use sha2::{Digest, Sha256};
 
 pub use dinov3::{Dinov3Config, Dinov3Vit};
 pub use error::TeacherError;
