@@ -34,3 +34,4 @@ demo: build
 ## Benchmarks (release build): teacher throughput and memory vs PyTorch when present.
 bench:
 	$(CARGO) bench --bench teacher
+	$(CARGO) bench --bench umt5
