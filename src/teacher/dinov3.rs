@@ -200,22 +200,7 @@ impl Act {
 impl Dinov3Config {
     /// Read and validate `config.json`.
     pub fn from_file(path: &Path) -> Result<Self> {
-        let text = std::fs::read_to_string(path).map_err(|source| TeacherError::Io {
-            path: path.into(),
-            source,
-        })?;
-        let cfg: Self =
-            serde_json::from_str(&text).map_err(|source| TeacherError::ConfigParse {
-                what: "config.json",
-                path: path.into(),
-                source,
-            })?;
-        cfg.validate().map_err(|msg| TeacherError::InvalidConfig {
-            what: "config.json",
-            path: Some(path.into()),
-            msg,
-        })?;
-        Ok(cfg)
+        super::read_json_config(path, "config.json", Self::validate)
     }
 
     /// ViT-B/16 as released (`facebook/dinov3-vitb16-pretrain-lvd1689m`).

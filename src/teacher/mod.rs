@@ -53,6 +53,29 @@ pub fn sha256_file(path: &Path) -> Result<String, TeacherError> {
     })
 }
 
+/// Read a JSON config file, parse it and run its `validate`; errors name the file (`what`).
+pub(crate) fn read_json_config<T: serde::de::DeserializeOwned>(
+    path: &Path,
+    what: &'static str,
+    validate: impl FnOnce(&T) -> Result<(), String>,
+) -> Result<T, TeacherError> {
+    let text = std::fs::read_to_string(path).map_err(|source| TeacherError::Io {
+        path: path.into(),
+        source,
+    })?;
+    let cfg: T = serde_json::from_str(&text).map_err(|source| TeacherError::ConfigParse {
+        what,
+        path: path.into(),
+        source,
+    })?;
+    validate(&cfg).map_err(|msg| TeacherError::InvalidConfig {
+        what,
+        path: Some(path.into()),
+        msg,
+    })?;
+    Ok(cfg)
+}
+
 impl Teacher {
     /// Load from a local dir (config.json + model.safetensors, preprocessor_config.json
     /// optional) or an HF repo id (see [`crate::hub`]). Weights are loaded strictly: any

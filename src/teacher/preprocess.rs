@@ -94,22 +94,7 @@ impl Default for PreprocessConfig {
 impl PreprocessConfig {
     /// Read and validate `preprocessor_config.json`.
     pub fn from_file(path: &Path) -> Result<Self, TeacherError> {
-        let text = std::fs::read_to_string(path).map_err(|source| TeacherError::Io {
-            path: path.into(),
-            source,
-        })?;
-        let cfg: Self =
-            serde_json::from_str(&text).map_err(|source| TeacherError::ConfigParse {
-                what: "preprocessor_config.json",
-                path: path.into(),
-                source,
-            })?;
-        cfg.validate().map_err(|msg| TeacherError::InvalidConfig {
-            what: "preprocessor_config.json",
-            path: Some(path.into()),
-            msg,
-        })?;
-        Ok(cfg)
+        super::read_json_config(path, "preprocessor_config.json", Self::validate)
     }
 
     /// Check that the config describes something this implementation reproduces exactly.
