@@ -11,6 +11,7 @@
 //! - [`text`]: FastWAM's umT5 text encoder, its tokenizer wrapper and text-embedding caches.
 //! - [`robust`]: the Robust-WAM method (queries, τ map, alignment head and loss, ablations).
 //! - [`train`]: the trainer, optimiser with savable state, schedule, run directory, metrics.
+//! - [`policy`]: inference — an exported WAM as a policy (observation in, action chunk out).
 //! - [`commands`]: one module per `robust-wam` subcommand.
 //! - [`util`]: small shared helpers (atomic writes, hashing, progress).
 
@@ -18,6 +19,7 @@ pub mod commands;
 pub mod data;
 pub mod hub;
 pub mod nn;
+pub mod policy;
 pub mod robust;
 pub mod targets;
 pub mod teacher;

@@ -8,6 +8,7 @@ use std::path::Path;
 
 use candle_core::{Device, Tensor};
 use robust_wam::data::LeRobotDataset;
+use robust_wam::policy::TextSpec;
 use robust_wam::robust::Ablation;
 use robust_wam::train::config::FinetuneConfig;
 use robust_wam::train::data::{text_stand_in, LeRobotSource, SourceSpec};
@@ -64,8 +65,11 @@ fn tiny_pipeline_builds_batches_and_trains() {
         image_size: cfg.data.image_size,
         action_key: cfg.data.action_key.clone(),
         state_key: cfg.data.state_key.clone(),
-        text_len: 8,
-        text_dim: mcfg.video_dit_config.text_dim,
+        text: TextSpec::StandIn {
+            context_len: 8,
+            dim: mcfg.video_dit_config.text_dim,
+        },
+        delta_action_dims: vec![],
         seed: 3,
     };
     let mut src =

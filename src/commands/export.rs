@@ -2,9 +2,12 @@
 //! Keeps the WAM's tensors under their own key names and the K query tokens
 //! (`robust_wam.queries`), drops the alignment head and the training state, and writes
 //! `robust_wam.json` with what is needed to place the queries (T_f, C, cameras, Δ, the action-step
-//! position of each query). A baseline run exports a plain WAM checkpoint. Verifies that the
-//! exported WAM loads strictly into the family's model and that every kept tensor is bit-identical
-//! to the checkpoint's.
+//! position of each query), plus the run's `policy.json` and `model_config.yaml` so the export is
+//! a policy directory (`predict`, `serve`). A baseline run exports a plain WAM checkpoint.
+//! Verifies that every kept tensor is bit-identical to the checkpoint's, that the export loads
+//! strictly as a policy, and that actions sampled from it equal the training-time model's
+//! (checkpoint WAM + queries placed from the run's config) for the same inputs and noise, bit for
+//! bit in f32.
 
 use std::collections::{BTreeMap, HashMap};
 use std::path::{Path, PathBuf};
@@ -13,10 +16,14 @@ use anyhow::{bail, Context};
 use candle_core::{Device, Tensor};
 use clap::Args;
 
-use crate::robust::{KEY_HEAD_BIAS, KEY_HEAD_WEIGHT, KEY_QUERIES};
+use crate::policy::{
+    read_model_config, seeded_noise, Policy, MODEL_CONFIG, MODEL_WEIGHTS, POLICY_JSON, ROBUST_JSON,
+};
+use crate::robust::{RobustParams, KEY_HEAD_BIAS, KEY_HEAD_WEIGHT, KEY_QUERIES};
 use crate::train::config::FinetuneConfig;
 use crate::wam::fastwam::config::FastWamConfig;
-use crate::wam::fastwam::FastWam;
+use crate::wam::fastwam::{FastWam, FastWamObservation};
+use crate::wam::WorldActionModel;
 
 /// Arguments of `robust-wam export`.
 #[derive(Debug, Args)]
@@ -57,11 +64,22 @@ pub fn run(args: ExportArgs) -> anyhow::Result<()> {
         .with_context(|| format!("{}", mp.display()))?
         .into_iter()
         .collect();
-    if args.out.join("model.safetensors").exists() {
+    if args.out.join(MODEL_WEIGHTS).exists() || args.out.join(POLICY_JSON).exists() {
         bail!(
             "{} already holds an export; choose another --out or remove it",
             args.out.display()
         );
+    }
+    let run_root = cfg_path.parent().map(Path::to_path_buf).unwrap_or_default();
+    let (run_policy, run_mcfg) = (run_root.join(POLICY_JSON), run_root.join(MODEL_CONFIG));
+    for f in [&run_policy, &run_mcfg] {
+        if !f.is_file() {
+            bail!(
+                "{} is missing: the run predates policy export (finetune writes it at start); \
+                 resume the run once with `finetune --resume` to write it",
+                f.display()
+            );
+        }
     }
     let mut kept = BTreeMap::new();
     let mut dropped = BTreeMap::new();
@@ -77,10 +95,12 @@ pub fn run(args: ExportArgs) -> anyhow::Result<()> {
         .filter(|(k, _)| k.as_str() != KEY_QUERIES)
         .map(|(k, t)| (k.clone(), t.clone()))
         .collect();
-    let mtext = std::fs::read_to_string(&cfg.model.config)
-        .with_context(|| format!("model.config {}", cfg.model.config.display()))?;
-    let mcfg: FastWamConfig = serde_yaml::from_str(&mtext)?;
+    let mcfg = read_model_config(&run_mcfg)?;
     std::fs::create_dir_all(&args.out).with_context(|| format!("{}", args.out.display()))?;
+    for (src, name) in [(&run_policy, POLICY_JSON), (&run_mcfg, MODEL_CONFIG)] {
+        let bytes = std::fs::read(src).with_context(|| format!("{}", src.display()))?;
+        crate::util::atomic_write(&args.out.join(name), &bytes)?;
+    }
     let out_model = args.out.join("model.safetensors");
     let kept_map: HashMap<String, Tensor> = kept.clone().into_iter().collect();
     crate::util::atomic_write_with(&out_model, |tmp| {
@@ -103,7 +123,7 @@ pub fn run(args: ExportArgs) -> anyhow::Result<()> {
             "positions": r.query_positions(mcfg.action_horizon),
             "positions_meaning": "0-indexed action step tau_j - 1, tau_j = min(j*delta, L); null = identity rotation",
         });
-        let mpath = args.out.join("robust_wam.json");
+        let mpath = args.out.join(ROBUST_JSON);
         crate::util::atomic_write(&mpath, serde_json::to_string_pretty(&meta)?.as_bytes())?;
     }
     // verification: strict load of the WAM keys, bit-identical tensors
@@ -125,20 +145,17 @@ pub fn run(args: ExportArgs) -> anyhow::Result<()> {
             bail!("export of `{k}` differs from the checkpoint");
         }
     }
-    FastWam::from_tensors(
-        &mcfg,
-        wam,
-        &out_model.display().to_string(),
-        &Device::Cpu,
-        candle_core::DType::F32,
-    )
-    .context("the exported WAM does not load strictly into the model")?;
+    let max_diff = verify_actions(&args.out, &mcfg, wam, &all, &cfg)?;
     for k in dropped.keys() {
         println!("dropped {k} {:?}", dropped[k].dims());
     }
     println!(
         "dropped the training state ({})",
         ck.join("training_state").display()
+    );
+    println!(
+        "verified: the export loads strictly as a policy; actions sampled from it equal the \
+         training-time model's for the same inputs and noise (max |Δ| = {max_diff:e})"
     );
     println!(
         "export {}: {} tensors, {:.2} MB (checkpoint model {:.2} MB); {}",
@@ -153,4 +170,68 @@ pub fn run(args: ExportArgs) -> anyhow::Result<()> {
         }
     );
     Ok(())
+}
+
+/// Seeded `N(0, 1)` values of a shape (the verification's synthetic inputs).
+fn randn(seed: u64, dims: &[usize], dev: &Device) -> anyhow::Result<Tensor> {
+    let n: usize = dims.iter().product();
+    Ok(seeded_noise(seed, (1, 1, n), dev)?.reshape(dims)?)
+}
+
+/// Sample actions from the export (loaded as a policy) and from the training-time model (the
+/// checkpoint's WAM tensors + its queries placed by the run's config) for the same synthetic
+/// observation and noise; they must be bit-identical. Returns the max |Δ| (0).
+fn verify_actions(
+    out: &Path,
+    mcfg: &FastWamConfig,
+    wam: HashMap<String, Tensor>,
+    all: &BTreeMap<String, Tensor>,
+    cfg: &FinetuneConfig,
+) -> anyhow::Result<f64> {
+    let dev = Device::Cpu;
+    let policy = Policy::load(out, &dev).context("the export does not load as a policy")?;
+    let train_model = FastWam::from_tensors(mcfg, wam, "checkpoint", &dev, candle_core::DType::F32)
+        .context("the checkpoint's WAM does not load strictly into the model")?;
+    let extra = if cfg.robust.num_queries() > 0 {
+        let p = RobustParams::from_tensors(
+            all,
+            &cfg.robust,
+            train_model.action_width(),
+            candle_core::DType::F32,
+        )?;
+        Some(p.extra_tokens(&cfg.robust, train_model.action_horizon())?)
+    } else {
+        None
+    };
+    let v = &mcfg.video_dit_config;
+    let [h, w] = policy.spec().image_size;
+    let c = policy.spec().video_cameras.len();
+    let text_len = policy.spec().text.context_len();
+    let obs = FastWamObservation {
+        first_frame_latents: randn(1, &[1, v.in_dim, 1, h / 16, w * c / 16], &dev)?,
+        context: randn(2, &[1, text_len, v.text_dim], &dev)?,
+        context_mask: Tensor::ones((1, text_len), candle_core::DType::U8, &dev)?,
+        proprio: randn(3, &[1, mcfg.proprio_dim], &dev)?,
+    };
+    let noise = seeded_noise(42, (1, policy.horizon(), policy.action_dim()), &dev)?;
+    let a = policy
+        .sample(&obs, &noise)?
+        .flatten_all()?
+        .to_vec1::<f32>()?;
+    let b = train_model
+        .sample_actions(&obs, &noise, policy.steps(), extra.as_ref())?
+        .flatten_all()?
+        .to_vec1::<f32>()?;
+    let max = a
+        .iter()
+        .zip(&b)
+        .map(|(x, y)| (x - y).abs() as f64)
+        .fold(0.0, f64::max);
+    if a.iter().zip(&b).any(|(x, y)| x.to_bits() != y.to_bits()) {
+        bail!(
+            "actions sampled from the export differ from the training-time model's \
+             (max |Δ| = {max:e}); the export is not usable"
+        );
+    }
+    Ok(max)
 }

@@ -3,14 +3,14 @@
 //! against the dataset, the targets and the model before loading any weights, writes the
 //! resolved config into the run directory, then trains (see `docs/finetune.md`).
 
-use std::collections::HashMap;
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 
 use anyhow::{bail, Context};
-use candle_core::{DType, Device, Tensor};
+use candle_core::DType;
 use clap::Args;
 
 use crate::data::LeRobotDataset;
+use crate::policy::{load_vae, PolicySpec, TextSpec, MODEL_CONFIG, POLICY_JSON};
 use crate::robust::RobustParams;
 use crate::targets::Targets;
 use crate::train::config::{DataFacts, FinetuneConfig, TextSource};
@@ -19,7 +19,7 @@ use crate::train::run::{RunDir, RunMode};
 use crate::train::trainer::{LoopConfig, Trainer};
 use crate::util::{parse_device, ProgressMode};
 use crate::wam::fastwam::config::FastWamConfig;
-use crate::wam::fastwam::vae::WanVaeEncoder;
+use crate::wam::fastwam::vae::VaeConfig;
 use crate::wam::fastwam::FastWam;
 use crate::wam::WorldActionModel;
 
@@ -57,13 +57,6 @@ pub fn run(args: FinetuneArgs) -> anyhow::Result<()> {
         "none" => ProgressMode::None,
         o => bail!("--progress {o}: use auto, bar, lines or none"),
     };
-    if let TextSource::Umt5Cache { dir } = &cfg.data.text {
-        bail!(
-            "data.text: the umT5 cache reader ({}) is not built yet; use `text: {{kind: stand_in}}` \
-             (a deterministic stand-in per task string)",
-            dir.display()
-        );
-    }
     let device = parse_device(&cfg.train.device)?;
     let dtype = if cfg.model.dtype == "bf16" {
         DType::BF16
@@ -105,24 +98,8 @@ pub fn run(args: FinetuneArgs) -> anyhow::Result<()> {
             .with_context(|| format!("model.checkpoint {}", p.display()))?,
         None => FastWam::random(&mcfg, cfg.model.init_seed, &device, dtype)?,
     };
-    let vae_path = cfg
-        .model
-        .vae
-        .as_ref()
-        .context("model.vae: the VAE weights are needed to encode frames")?;
-    let vae_cfg = cfg
-        .model
-        .vae_config
-        .as_ref()
-        .context("model.vae_config: the VAE architecture is needed")?;
-    let raw = candle_core::safetensors::load(vae_path, &Device::Cpu)
-        .with_context(|| format!("model.vae {}", vae_path.display()))?;
-    let has_prefix = raw.keys().any(|k| k.starts_with("model."));
-    let w: HashMap<String, Tensor> = raw
-        .into_iter()
-        .filter(|(k, _)| !has_prefix || k.starts_with("model."))
-        .collect();
-    let vae = WanVaeEncoder::from_tensors(vae_cfg, w, &vae_path.display().to_string(), &device)?;
+    let (vae_path, vae_cfg) = vae_of(&cfg)?;
+    let vae = load_vae(&vae_path, &vae_cfg, &device)?;
     let params = (cfg.robust.num_queries() > 0)
         .then(|| RobustParams::init(&cfg.robust, model.action_width(), cfg.train.seed, &device))
         .transpose()?;
@@ -135,11 +112,28 @@ pub fn run(args: FinetuneArgs) -> anyhow::Result<()> {
         image_size: cfg.data.image_size,
         action_key: cfg.data.action_key.clone(),
         state_key: cfg.data.state_key.clone(),
-        text_len: cfg.data.text_len,
-        text_dim: mcfg.video_dit_config.text_dim,
+        text: text_spec(&cfg, mcfg.video_dit_config.text_dim)?,
+        delta_action_dims: cfg.data.delta_action_dims.clone(),
         seed: cfg.train.seed,
     };
+    let text = spec.text.clone();
     let mut src = LeRobotSource::new(ds, targets, cfg.robust.clone(), vae, spec, device)?;
+    // what inference needs: the statistics, cameras, text source and VAE (copied by export)
+    let pspec = PolicySpec {
+        family: cfg.model.family.clone(),
+        video_cameras: cfg.data.video_cameras.clone(),
+        image_size: cfg.data.image_size,
+        action_key: cfg.data.action_key.clone(),
+        state_key: cfg.data.state_key.clone(),
+        action_stats: src.action_stats().clone(),
+        state_stats: src.state_stats().clone(),
+        text,
+        vae: vae_path,
+        vae_config: vae_cfg,
+        dataset: absolute(&cfg.data.dataset),
+    };
+    pspec.write(&run.root().join(POLICY_JSON))?;
+    crate::util::atomic_write(&run.root().join(MODEL_CONFIG), mtext.as_bytes())?;
     let lc = LoopConfig {
         steps: cfg.train.steps,
         grad_accum: cfg.train.grad_accum,
@@ -182,4 +176,43 @@ pub fn run(args: FinetuneArgs) -> anyhow::Result<()> {
     println!("metrics: {}", root.join("metrics.jsonl").display());
     println!("loss curve: {}", root.join("loss_curve.png").display());
     Ok(())
+}
+
+/// `path` made absolute (canonical when it exists), so a saved spec works from any directory.
+pub fn absolute(path: &Path) -> PathBuf {
+    path.canonicalize().unwrap_or_else(|_| {
+        std::env::current_dir()
+            .map(|d| d.join(path))
+            .unwrap_or_else(|_| path.to_path_buf())
+    })
+}
+
+/// The run's VAE weights (absolute) and architecture.
+pub fn vae_of(cfg: &FinetuneConfig) -> anyhow::Result<(PathBuf, VaeConfig)> {
+    let p = cfg
+        .model
+        .vae
+        .as_ref()
+        .context("model.vae: the VAE weights are needed to encode frames")?;
+    let c = cfg
+        .model
+        .vae_config
+        .clone()
+        .context("model.vae_config: the VAE architecture is needed")?;
+    Ok((absolute(p), c))
+}
+
+/// The run's text source as a [`TextSpec`] (`text_dim` = the model's text width).
+pub fn text_spec(cfg: &FinetuneConfig, text_dim: usize) -> anyhow::Result<TextSpec> {
+    Ok(match &cfg.data.text {
+        TextSource::StandIn => TextSpec::StandIn {
+            context_len: cfg.data.text_len,
+            dim: text_dim,
+        },
+        TextSource::Umt5Cache { dir, enc_id } => TextSpec::Umt5Cache {
+            dir: absolute(dir),
+            context_len: cfg.data.text_len,
+            enc_id: enc_id.clone(),
+        },
+    })
 }

@@ -7,6 +7,7 @@ pub mod export;
 pub mod extract_targets;
 pub mod finetune;
 pub mod parity;
+pub mod predict;
 
 /// Post-train video World-Action Models with Robust-WAM.
 #[derive(Debug, Parser)]
@@ -26,6 +27,8 @@ enum Command {
     Finetune(finetune::FinetuneArgs),
     /// Write the inference checkpoint: the WAM + queries, without the alignment head or training state.
     Export(export::ExportArgs),
+    /// Sample an action chunk from an exported (or base) checkpoint for a dataset frame or given inputs.
+    Predict(predict::PredictArgs),
     /// Compare our model against a reference fixture case; exits non-zero above the tolerance.
     Parity(parity::ParityArgs),
 }
@@ -39,6 +42,7 @@ impl Cli {
             Command::Finetune(args) => finetune::run(args),
             Command::Export(args) => export::run(args),
             Command::Parity(args) => parity::run(args),
+            Command::Predict(args) => predict::run(args).map(|_| ()),
         }
     }
 }

@@ -85,6 +85,10 @@ fn d_save() -> u64 {
     1000
 }
 
+fn d_enc_id() -> String {
+    crate::text::FASTWAM_ENC_ID.to_string()
+}
+
 /// `model:` — the WAM and its weights.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
@@ -126,6 +130,9 @@ pub enum TextSource {
     Umt5Cache {
         /// The cache directory.
         dir: PathBuf,
+        /// The encoder id in the cache file names (FastWAM: `wan22ti2v5b`).
+        #[serde(default = "d_enc_id")]
+        enc_id: String,
     },
 }
 
@@ -155,6 +162,10 @@ pub struct DataSection {
     /// Text tokens per sample (the reference's umT5 cache: 128).
     #[serde(default = "d_text_len")]
     pub text_len: usize,
+    /// Action dimensions that are deltas (FastWAM LIBERO: the 6 eef-pose dims `[0, 1, 2, 3, 4,
+    /// 5]`): zeroed on padded action steps before normalising (`delta_action_dim_mask`).
+    #[serde(default)]
+    pub delta_action_dims: Vec<usize>,
 }
 
 /// `train:` — the loop.

@@ -14,9 +14,10 @@
 //! - actions at `t .. t+L−1` and the proprio row at `t`, clamped and flagged the same way,
 //!   min/max-normalised with the dataset-wide statistics:
 //!   `clamp((x − min)·2/(max − min) − 1, −5, 5)`, or `x − min` where `max − min < 1e−4`;
-//!   (the reference's `delta_action_dim_mask` zeroing of padded delta dims is not applied yet);
-//! - text: a deterministic stand-in per task string — `text_len × text_dim` N(0, 1) values from
-//!   `StdRng` seeded by the first 8 bytes of SHA-256 of the task string (NOT umT5);
+//!   before normalising, the `delta_action_dims` of padded action steps are set to 0 (the
+//!   reference's `delta_action_dim_mask`: a padded *delta* action means "do not move");
+//! - text: [`crate::policy::TextContext`] — FastWAM's umT5 cache (`kind: umt5_cache`) or a
+//!   deterministic stand-in per task string (`kind: stand_in`, NOT umT5);
 //! - targets: `z*_{j,c}` = the stored target of frame `min(t + offset_j, len − 1)` of camera c
 //!   (offset_j = j·Δ, or 0 for the current-frame ablation), the same clamp as the frames.
 
@@ -30,6 +31,9 @@ use rand::SeedableRng;
 use super::trainer::{splitmix64, BatchSource};
 use super::TrainError;
 use crate::data::LeRobotDataset;
+pub use crate::policy::text::text_stand_in;
+pub use crate::policy::MinMax;
+use crate::policy::{frames_to_pixels, TextContext, TextSpec};
 use crate::robust::RobustConfig;
 use crate::targets::{EpisodeTargets, Targets};
 use crate::wam::fastwam::vae::WanVaeEncoder;
@@ -37,55 +41,6 @@ use crate::wam::fastwam::{FastWam, FastWamBatch};
 
 fn data_err(e: impl std::fmt::Display) -> TrainError {
     TrainError::Data(e.to_string())
-}
-
-/// Min/max normalisation statistics of one column.
-#[derive(Debug, Clone, PartialEq)]
-pub struct MinMax {
-    /// Per-dimension minimum.
-    pub min: Vec<f32>,
-    /// Per-dimension maximum.
-    pub max: Vec<f32>,
-}
-
-impl MinMax {
-    /// Statistics over every row of `values` (`[rows, dim]` row-major).
-    pub fn of(values: &[f32], dim: usize) -> Self {
-        let mut min = vec![f32::INFINITY; dim];
-        let mut max = vec![f32::NEG_INFINITY; dim];
-        for row in values.chunks(dim) {
-            for (i, &x) in row.iter().enumerate() {
-                min[i] = min[i].min(x);
-                max[i] = max[i].max(x);
-            }
-        }
-        Self { min, max }
-    }
-
-    /// FastWAM's `SingleFieldLinearNormalizer` (mode min/max).
-    pub fn normalize(&self, x: f32, i: usize) -> f32 {
-        let range = self.max[i] - self.min[i];
-        if range < 1e-4 {
-            x - self.min[i]
-        } else {
-            ((x - self.min[i]) * 2.0 / range - 1.0).clamp(-5.0, 5.0)
-        }
-    }
-}
-
-/// The deterministic text stand-in of a task string: `[text_len, text_dim]`.
-pub fn text_stand_in(task: &str, text_len: usize, text_dim: usize) -> Vec<f32> {
-    let h = crate::util::sha256_bytes(task.as_bytes());
-    let seed = u64::from_str_radix(&h[..16], 16).expect("hex");
-    let mut rng = StdRng::seed_from_u64(seed);
-    (0..text_len * text_dim)
-        .map(|_| {
-            use rand::Rng;
-            let u1: f64 = 1.0 - rng.gen::<f64>();
-            let u2: f64 = rng.gen::<f64>();
-            ((-2.0 * u1.ln()).sqrt() * (2.0 * std::f64::consts::PI * u2).cos()) as f32
-        })
-        .collect()
 }
 
 /// What the source needs to know.
@@ -105,10 +60,10 @@ pub struct SourceSpec {
     pub action_key: String,
     /// Proprio column.
     pub state_key: String,
-    /// Text tokens of the stand-in.
-    pub text_len: usize,
-    /// Text width.
-    pub text_dim: usize,
+    /// The text context source.
+    pub text: TextSpec,
+    /// Action dimensions that are deltas: zeroed on padded action steps before normalising.
+    pub delta_action_dims: Vec<usize>,
     /// The run's seed.
     pub seed: u64,
 }
@@ -128,6 +83,7 @@ pub struct LeRobotSource {
     state_dim: usize,
     action_stats: MinMax,
     state_stats: MinMax,
+    text: TextContext,
 }
 
 impl LeRobotSource {
@@ -161,7 +117,15 @@ impl LeRobotSource {
         if windows.is_empty() {
             return Err(data_err("the dataset has no frames"));
         }
+        if let Some(&d) = spec.delta_action_dims.iter().find(|&&d| d >= ad) {
+            return Err(data_err(format!(
+                "data.delta_action_dims: dimension {d} is out of range for the {ad}-d `{}` column",
+                spec.action_key
+            )));
+        }
+        let text = TextContext::from_spec(&spec.text, &device).map_err(data_err)?;
         Ok(Self {
+            text,
             action_stats: MinMax::of(&all_a, ad),
             state_stats: MinMax::of(&all_s, sd),
             ds,
@@ -178,9 +142,14 @@ impl LeRobotSource {
         })
     }
 
-    /// The action statistics (saved with the run for inference).
+    /// The action statistics (saved with the run for inference, `policy.json`).
     pub fn action_stats(&self) -> &MinMax {
         &self.action_stats
+    }
+
+    /// The proprio statistics.
+    pub fn state_stats(&self) -> &MinMax {
+        &self.state_stats
     }
 
     /// The window of global sample `n`.
@@ -201,28 +170,14 @@ impl LeRobotSource {
         let idx: Vec<usize> = idx.iter().map(|&i| i.min(len - 1)).collect();
         let [h, w] = self.spec.image_size;
         let c = self.spec.video_cameras.len();
-        let mut buf = vec![0f32; 3 * n * h * w * c];
-        for (ci, cam) in self.spec.video_cameras.iter().enumerate() {
-            let frames = self.ds.frames(ep, cam, &idx).map_err(data_err)?;
-            for (fi, img) in frames.into_iter().enumerate() {
-                let img = if img.width() as usize != w || img.height() as usize != h {
-                    image::imageops::resize(
-                        &img,
-                        w as u32,
-                        h as u32,
-                        image::imageops::FilterType::Triangle,
-                    )
-                } else {
-                    img
-                };
-                for (x, y, p) in img.enumerate_pixels() {
-                    for ch in 0..3 {
-                        let o = ((ch * n + fi) * h + y as usize) * (w * c) + ci * w + x as usize;
-                        buf[o] = p.0[ch] as f32 / 255.0 * 2.0 - 1.0;
-                    }
-                }
+        let mut frames = vec![Vec::with_capacity(c); n]; // [n][C]
+        for cam in &self.spec.video_cameras {
+            let imgs = self.ds.frames(ep, cam, &idx).map_err(data_err)?;
+            for (fi, img) in imgs.into_iter().enumerate() {
+                frames[fi].push(img);
             }
         }
+        let buf = frames_to_pixels(&frames, self.spec.image_size);
         Ok((Tensor::from_vec(buf, (3, n, h, w * c), &self.device)?, pad))
     }
 
@@ -276,29 +231,40 @@ impl BatchSource<FastWam> for LeRobotSource {
             let (a, st) = &self.columns[&ep];
             for i in 0..l {
                 let f = (t + i).min(len - 1);
-                apad.push(u8::from(t + i >= len));
+                let padded = t + i >= len;
+                apad.push(u8::from(padded));
                 for d in 0..self.action_dim {
-                    acts.push(self.action_stats.normalize(a[f * self.action_dim + d], d));
+                    let x = if padded && self.spec.delta_action_dims.contains(&d) {
+                        0.0
+                    } else {
+                        a[f * self.action_dim + d]
+                    };
+                    acts.push(self.action_stats.normalize(x, d));
                 }
                 for d in 0..self.state_dim {
                     props.push(self.state_stats.normalize(st[f * self.state_dim + d], d));
                 }
             }
             let task = info.tasks.first().cloned().unwrap_or_default();
-            ctx.extend(text_stand_in(&task, self.spec.text_len, self.spec.text_dim));
+            ctx.push(
+                self.text
+                    .context(&task)
+                    .map_err(|e| data_err(format!("episode {ep} (task {task:?}): {e}")))?,
+            );
             if self.robust.num_queries() > 0 {
                 tgts.push(self.targets_of(ep, t, len)?);
             }
         }
         let dev = &self.device;
+        let text_len = self.spec.text.context_len();
         let video = Tensor::stack(&videos, 0)?; // [B, 3, T, H, W·C]
         let latents = self.vae.encode(&video)?.latents; // [B, z, F, h, w]
         let n_pix = l / self.spec.ratio + 1;
         let batch = FastWamBatch {
             clean_latents: latents,
             action: Tensor::from_vec(acts, (b, l, self.action_dim), dev)?,
-            context: Tensor::from_vec(ctx, (b, self.spec.text_len, self.spec.text_dim), dev)?,
-            context_mask: Tensor::ones((b, self.spec.text_len), DType::U8, dev)?,
+            context: Tensor::stack(&ctx, 0)?, // [B, text_len, text_dim]
+            context_mask: Tensor::ones((b, text_len), DType::U8, dev)?,
             proprio: Tensor::from_vec(props, (b, l, self.state_dim), dev)?,
             image_is_pad: Some(Tensor::from_vec(ipad, (b, n_pix), dev)?),
             action_is_pad: Some(Tensor::from_vec(apad, (b, l), dev)?),

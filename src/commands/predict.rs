@@ -1,0 +1,338 @@
+//! `robust-wam predict`: sample an action chunk with the WAM's own sampler from an exported
+//! checkpoint (`--checkpoint EXPORT_DIR`) or a base model described by a finetune config
+//! (`--config configs/X.yaml`: its `model.checkpoint`, VAE, cameras, text source, and statistics
+//! computed from its dataset), for a dataset frame (`--episode E --frame T`) or for given images
+//! + instruction + proprio (`--image CAM=FILE ... --state ... --prompt ...`).
+
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+
+use anyhow::{bail, Context};
+use clap::Args;
+
+use crate::data::LeRobotDataset;
+use crate::policy::{
+    load_vae, read_model_config, Policy, PolicyInput, PolicyOptions, PolicyOutput, PolicySpec,
+};
+use crate::train::config::FinetuneConfig;
+use crate::train::data::MinMax;
+use crate::util::parse_device;
+use crate::wam::fastwam::FastWam;
+
+/// Arguments of `robust-wam predict`.
+#[derive(Debug, Args)]
+pub struct PredictArgs {
+    /// A policy directory written by `robust-wam export`.
+    #[arg(long, conflicts_with = "config", required_unless_present = "config")]
+    pub checkpoint: Option<PathBuf>,
+    /// Instead of an export: a finetune config whose `model.checkpoint` (base WAM, or seeded
+    /// random init when null), VAE, cameras and text source are used; the normalisation
+    /// statistics are computed from its dataset.
+    #[arg(long)]
+    pub config: Option<PathBuf>,
+    /// The LeRobot dataset to take the observation from (default: the one the policy was
+    /// trained on).
+    #[arg(long)]
+    pub dataset: Option<PathBuf>,
+    /// Episode index of the observation (dataset mode).
+    #[arg(long, default_value_t = 0)]
+    pub episode: usize,
+    /// Frame index within the episode (dataset mode).
+    #[arg(long, default_value_t = 0)]
+    pub frame: usize,
+    /// An image per camera, `CAMERA=FILE` (repeat for each camera); switches to given-input mode
+    /// (with --state and --prompt).
+    #[arg(long = "image", value_name = "CAMERA=FILE")]
+    pub images: Vec<String>,
+    /// The raw proprio row, comma-separated (given-input mode).
+    #[arg(long, allow_hyphen_values = true)]
+    pub state: Option<String>,
+    /// The task instruction (given-input mode; in dataset mode it overrides the episode's task).
+    #[arg(long)]
+    pub prompt: Option<String>,
+    /// Seed of the initial noise (FastWAM's closed loop uses 42 on every call).
+    #[arg(long, default_value_t = 42)]
+    pub seed: u64,
+    /// Sampler steps (default: the model config's num_inference_steps).
+    #[arg(long)]
+    pub steps: Option<usize>,
+    /// VAE weights overriding policy.json's path.
+    #[arg(long)]
+    pub vae: Option<PathBuf>,
+    /// Embed the prompt on the fly with this umT5 encoder (directory with the weights and
+    /// tokenizer.json) instead of the run's text source.
+    #[arg(long)]
+    pub text_encoder: Option<PathBuf>,
+    /// `cpu`, `cuda`, `cuda:N`, `metal`.
+    #[arg(long, default_value = "cpu")]
+    pub device: String,
+    /// Also write the result as JSON here.
+    #[arg(long)]
+    pub out: Option<PathBuf>,
+}
+
+/// Policy for a finetune config's base model: the config's checkpoint (or random init), its
+/// VAE and text source, and min/max statistics over its dataset.
+pub fn policy_from_config(
+    path: &Path,
+    device: &candle_core::Device,
+    opts: &PolicyOptions,
+) -> anyhow::Result<Policy> {
+    let cfg = FinetuneConfig::load(path, &[])?;
+    cfg.validate()?;
+    let mcfg = read_model_config(&cfg.model.config)?;
+    let ds = LeRobotDataset::open(&cfg.data.dataset)
+        .with_context(|| format!("data.dataset {}", cfg.data.dataset.display()))?;
+    let stats = |key: &str| -> anyhow::Result<MinMax> {
+        let (mut all, mut dim) = (vec![], 0);
+        for ep in ds.episodes() {
+            let (v, d) = ds.column_f32(ep.index, key)?;
+            all.extend(v);
+            dim = d;
+        }
+        Ok(MinMax::of(&all, dim))
+    };
+    let (vae, vae_config) = super::finetune::vae_of(&cfg)?;
+    load_vae(&vae, &vae_config, device)?; // fail early, naming the file
+    let spec = PolicySpec {
+        family: cfg.model.family.clone(),
+        video_cameras: cfg.data.video_cameras.clone(),
+        image_size: cfg.data.image_size,
+        action_key: cfg.data.action_key.clone(),
+        state_key: cfg.data.state_key.clone(),
+        action_stats: stats(&cfg.data.action_key)?,
+        state_stats: stats(&cfg.data.state_key)?,
+        text: super::finetune::text_spec(&cfg, mcfg.video_dit_config.text_dim)?,
+        vae,
+        vae_config,
+        dataset: super::finetune::absolute(&cfg.data.dataset),
+    };
+    let model = match &cfg.model.checkpoint {
+        Some(p) => FastWam::load(&mcfg, p, device, candle_core::DType::F32)
+            .with_context(|| format!("model.checkpoint {}", p.display()))?,
+        None => FastWam::random(&mcfg, cfg.model.init_seed, device, candle_core::DType::F32)?,
+    };
+    Ok(Policy::assemble(
+        model, mcfg, None, spec, path, device, opts,
+    )?)
+}
+
+/// The observation from a dataset frame, and the ground-truth actions `t .. t+L−1` (clamped to
+/// the episode end).
+fn dataset_input(
+    policy: &Policy,
+    args: &PredictArgs,
+) -> anyhow::Result<(PolicyInput, Vec<f32>, String)> {
+    let root = args
+        .dataset
+        .clone()
+        .unwrap_or_else(|| policy.spec().dataset.clone());
+    let ds = LeRobotDataset::open(&root)
+        .with_context(|| format!("--dataset {} (pass --dataset DIR)", root.display()))?;
+    let ep = ds.episode(args.episode)?.clone();
+    if args.frame >= ep.length {
+        bail!(
+            "--frame {}: episode {} has {} frames (0..{})",
+            args.frame,
+            args.episode,
+            ep.length,
+            ep.length - 1
+        );
+    }
+    let mut images = BTreeMap::new();
+    for cam in policy.cameras() {
+        let mut f = ds.frames(args.episode, cam, &[args.frame])?;
+        images.insert(cam.clone(), f.remove(0));
+    }
+    let spec = policy.spec();
+    let (s, sd) = ds.column_f32(args.episode, &spec.state_key)?;
+    let state = s[args.frame * sd..(args.frame + 1) * sd].to_vec();
+    let (a, ad) = ds.column_f32(args.episode, &spec.action_key)?;
+    let gt = (0..policy.horizon())
+        .flat_map(|i| {
+            let f = (args.frame + i).min(ep.length - 1);
+            a[f * ad..(f + 1) * ad].to_vec()
+        })
+        .collect();
+    let prompt = match &args.prompt {
+        Some(p) => p.clone(),
+        None => ep.tasks.first().cloned().unwrap_or_default(),
+    };
+    let what = format!(
+        "{} episode {} frame {}",
+        root.display(),
+        args.episode,
+        args.frame
+    );
+    Ok((
+        PolicyInput {
+            images,
+            state,
+            prompt,
+            seed: args.seed,
+        },
+        gt,
+        what,
+    ))
+}
+
+/// The observation from `--image`, `--state`, `--prompt`.
+fn given_input(policy: &Policy, args: &PredictArgs) -> anyhow::Result<PolicyInput> {
+    let mut images = BTreeMap::new();
+    for spec in &args.images {
+        let (cam, file) = spec
+            .split_once('=')
+            .with_context(|| format!("--image {spec}: use CAMERA=FILE"))?;
+        if !policy.cameras().iter().any(|c| c == cam) {
+            bail!(
+                "--image {spec}: camera `{cam}` is not one of the policy's cameras {:?}",
+                policy.cameras()
+            );
+        }
+        let img = image::open(file)
+            .with_context(|| format!("--image {spec}: cannot read {file}"))?
+            .to_rgb8();
+        images.insert(cam.to_string(), img);
+    }
+    for cam in policy.cameras() {
+        if !images.contains_key(cam) {
+            bail!(
+                "no --image for camera `{cam}` (the policy needs {:?})",
+                policy.cameras()
+            );
+        }
+    }
+    let state = args
+        .state
+        .as_deref()
+        .context("--state: give the raw proprio row, comma-separated")?
+        .split(',')
+        .map(|v| {
+            v.trim()
+                .parse::<f32>()
+                .with_context(|| format!("--state: `{v}` is not a number"))
+        })
+        .collect::<anyhow::Result<Vec<_>>>()?;
+    let prompt = args
+        .prompt
+        .clone()
+        .context("--prompt: give the task instruction")?;
+    Ok(PolicyInput {
+        images,
+        state,
+        prompt,
+        seed: args.seed,
+    })
+}
+
+fn rows(v: &[f32], a: usize) -> Vec<Vec<f32>> {
+    v.chunks(a).map(<[f32]>::to_vec).collect()
+}
+
+/// Run the command.
+pub fn run(args: PredictArgs) -> anyhow::Result<PolicyOutput> {
+    let device = parse_device(&args.device)?;
+    let opts = PolicyOptions {
+        vae: args.vae.clone(),
+        text_encoder: args.text_encoder.clone(),
+        steps: args.steps,
+    };
+    let t0 = std::time::Instant::now();
+    let (policy, source) = match (&args.checkpoint, &args.config) {
+        (Some(dir), _) => (
+            Policy::load_with(dir, &device, &opts)
+                .with_context(|| format!("--checkpoint {}", dir.display()))?,
+            dir.display().to_string(),
+        ),
+        (None, Some(cfg)) => (
+            policy_from_config(cfg, &device, &opts)
+                .with_context(|| format!("--config {}", cfg.display()))?,
+            format!("{} (base model)", cfg.display()),
+        ),
+        (None, None) => bail!("pass --checkpoint EXPORT_DIR or --config CONFIG.yaml"),
+    };
+    let load_s = t0.elapsed().as_secs_f64();
+    let given = !args.images.is_empty() || args.state.is_some();
+    let (input, gt, what) = if given {
+        (
+            given_input(&policy, &args)?,
+            None,
+            "given images".to_string(),
+        )
+    } else {
+        let (i, g, w) = dataset_input(&policy, &args)?;
+        (i, Some(g), w)
+    };
+    let t1 = std::time::Instant::now();
+    let out = policy.infer(&input)?;
+    let infer_s = t1.elapsed().as_secs_f64();
+    let a = out.action_dim;
+    eprintln!(
+        "predict: {source}, {} queries, {} sampler steps, seed {}; {what}; task {:?}",
+        policy.num_queries(),
+        policy.steps(),
+        args.seed,
+        input.prompt
+    );
+    println!(
+        "actions [{} x {}] (de-normalised{}):",
+        out.horizon,
+        a,
+        if gt.is_some() {
+            "; ground truth of the dataset in brackets"
+        } else {
+            ""
+        }
+    );
+    for (i, r) in rows(&out.actions, a).iter().enumerate() {
+        let p: Vec<String> = r.iter().map(|v| format!("{v:+.4}")).collect();
+        match &gt {
+            Some(g) => {
+                let q: Vec<String> = g[i * a..(i + 1) * a]
+                    .iter()
+                    .map(|v| format!("{v:+.4}"))
+                    .collect();
+                println!("  {i:>3}: {}   [{}]", p.join(" "), q.join(" "));
+            }
+            None => println!("  {i:>3}: {}", p.join(" ")),
+        }
+    }
+    let mse = gt.as_ref().map(|g| {
+        let st = &policy.spec().action_stats;
+        out.actions_normalized
+            .iter()
+            .zip(g)
+            .enumerate()
+            .map(|(i, (p, t))| {
+                let d = (p - st.normalize(*t, i % a)) as f64;
+                d * d
+            })
+            .sum::<f64>()
+            / g.len() as f64
+    });
+    if let Some(m) = mse {
+        println!("mse vs ground truth (normalised action space): {m:.4}");
+    }
+    println!("load {load_s:.2} s, inference {infer_s:.3} s");
+    if let Some(p) = &args.out {
+        let j = serde_json::json!({
+            "source": source,
+            "input": what,
+            "prompt": input.prompt,
+            "seed": args.seed,
+            "steps": policy.steps(),
+            "num_queries": policy.num_queries(),
+            "horizon": out.horizon,
+            "action_dim": a,
+            "actions": rows(&out.actions, a),
+            "actions_normalized": rows(&out.actions_normalized, a),
+            "ground_truth": gt.as_ref().map(|g| rows(g, a)),
+            "mse_normalized": mse,
+            "inference_s": infer_s,
+        });
+        crate::util::atomic_write(p, serde_json::to_string_pretty(&j)?.as_bytes())
+            .with_context(|| format!("--out {}", p.display()))?;
+        println!("wrote {}", p.display());
+    }
+    Ok(out)
+}

@@ -1,0 +1,649 @@
+//! Inference: an exported (or base) WAM as a policy — images + instruction + proprio in,
+//! a de-normalised action chunk out — for `predict`, `serve` and `export`'s verification.
+//!
+//! A policy directory (what `export` writes) holds:
+//! - `model.safetensors`: the WAM under its own key names, plus `robust_wam.queries` `[K, d]`
+//!   when the run had queries;
+//! - `model_config.yaml`: the family's model config;
+//! - `policy.json` ([`PolicySpec`]): cameras, image size, normalisation statistics, the text
+//!   source and the VAE — everything needed to turn an observation into model inputs;
+//! - `robust_wam.json` (runs with queries): T_f, C, Δ and the action-step position of each query.
+//!
+//! The observation path is the training path: every camera resized to `image_size` (bilinear),
+//! concatenated side by side in `video_cameras` order, mapped to [−1, 1], VAE-encoded as a
+//! one-frame video; the proprio row min/max-normalised; the text context from the run's text
+//! source. The sampler is the family's own (FastWAM: 10 Euler steps with the video KV cache),
+//! from `N(0, 1)` noise drawn from `StdRng(seed)`.
+
+pub mod text;
+
+use std::collections::{BTreeMap, HashMap};
+use std::path::{Path, PathBuf};
+
+use candle_core::{DType, Device, Tensor};
+use image::RgbImage;
+use rand::rngs::StdRng;
+use rand::SeedableRng;
+use serde::{Deserialize, Serialize};
+
+use crate::robust::KEY_QUERIES;
+use crate::wam::fastwam::config::FastWamConfig;
+use crate::wam::fastwam::vae::{VaeConfig, WanVaeEncoder};
+use crate::wam::fastwam::{FastWam, FastWamObservation};
+use crate::wam::{ExtraActionTokens, WorldActionModel};
+
+pub use text::{TextContext, TextSpec};
+
+/// File names inside a policy directory.
+pub const POLICY_JSON: &str = "policy.json";
+/// The family's model config inside a policy directory.
+pub const MODEL_CONFIG: &str = "model_config.yaml";
+/// The weights inside a policy / checkpoint directory.
+pub const MODEL_WEIGHTS: &str = "model.safetensors";
+/// Query placement metadata inside an export.
+pub const ROBUST_JSON: &str = "robust_wam.json";
+
+/// Errors of the policy layer.
+#[derive(Debug, thiserror::Error)]
+pub enum PolicyError {
+    /// A tensor operation failed.
+    #[error(transparent)]
+    Candle(#[from] candle_core::Error),
+    /// The WAM failed.
+    #[error(transparent)]
+    Wam(#[from] crate::wam::WamError),
+    /// The text context could not be made.
+    #[error(transparent)]
+    Text(Box<crate::text::TextError>),
+    /// A file of the policy directory is missing or malformed.
+    #[error("{path}: {msg}")]
+    File {
+        /// The file.
+        path: PathBuf,
+        /// What is wrong and how to fix it.
+        msg: String,
+    },
+    /// The observation does not fit the policy.
+    #[error("invalid observation: {0}")]
+    Input(String),
+}
+
+impl From<crate::text::TextError> for PolicyError {
+    fn from(e: crate::text::TextError) -> Self {
+        Self::Text(Box::new(e))
+    }
+}
+
+/// Result with [`PolicyError`].
+pub type Result<T> = std::result::Result<T, PolicyError>;
+
+fn file_err(path: &Path, msg: impl std::fmt::Display) -> PolicyError {
+    PolicyError::File {
+        path: path.to_path_buf(),
+        msg: msg.to_string(),
+    }
+}
+
+/// Min/max normalisation statistics of one column (FastWAM's `SingleFieldLinearNormalizer`,
+/// mode min/max, dataset-wide statistics).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct MinMax {
+    /// Per-dimension minimum.
+    pub min: Vec<f32>,
+    /// Per-dimension maximum.
+    pub max: Vec<f32>,
+}
+
+impl MinMax {
+    /// Statistics over every row of `values` (`[rows, dim]` row-major).
+    pub fn of(values: &[f32], dim: usize) -> Self {
+        let mut min = vec![f32::INFINITY; dim];
+        let mut max = vec![f32::NEG_INFINITY; dim];
+        for row in values.chunks(dim) {
+            for (i, &x) in row.iter().enumerate() {
+                min[i] = min[i].min(x);
+                max[i] = max[i].max(x);
+            }
+        }
+        Self { min, max }
+    }
+
+    /// Number of dimensions.
+    pub fn dim(&self) -> usize {
+        self.min.len()
+    }
+
+    /// `clamp((x − min)·2/(max − min) − 1, −5, 5)`, or `x − min` where `max − min < 1e−4`.
+    pub fn normalize(&self, x: f32, i: usize) -> f32 {
+        let range = self.max[i] - self.min[i];
+        if range < 1e-4 {
+            x - self.min[i]
+        } else {
+            ((x - self.min[i]) * 2.0 / range - 1.0).clamp(-5.0, 5.0)
+        }
+    }
+
+    /// The inverse map (`(x_n − offset)/scale` of the reference): `(x_n + 1)·(max − min)/2 + min`,
+    /// or `x_n + min` where `max − min < 1e−4`.
+    pub fn denormalize(&self, x: f32, i: usize) -> f32 {
+        let range = self.max[i] - self.min[i];
+        if range < 1e-4 {
+            x + self.min[i]
+        } else {
+            (x + 1.0) * range / 2.0 + self.min[i]
+        }
+    }
+}
+
+/// `policy.json`: how observations become model inputs and model outputs become actions.
+/// `finetune` writes it into the run directory; `export` copies it next to the weights.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct PolicySpec {
+    /// WAM family (`fastwam`).
+    pub family: String,
+    /// Cameras of the video stream, concatenated side by side in this order.
+    pub video_cameras: Vec<String>,
+    /// `[height, width]` each camera is resized to.
+    pub image_size: [usize; 2],
+    /// The dataset's action column (for documentation and `predict --dataset`).
+    pub action_key: String,
+    /// The dataset's proprio column.
+    pub state_key: String,
+    /// Action statistics (min/max over the training dataset).
+    pub action_stats: MinMax,
+    /// Proprio statistics.
+    pub state_stats: MinMax,
+    /// Where the text context comes from.
+    pub text: TextSpec,
+    /// The video VAE weights (absolute path at finetune time; `predict --vae` overrides).
+    pub vae: PathBuf,
+    /// The VAE architecture.
+    pub vae_config: VaeConfig,
+    /// The dataset the statistics come from (provenance).
+    pub dataset: PathBuf,
+}
+
+impl PolicySpec {
+    /// Read `policy.json`.
+    pub fn read(path: &Path) -> Result<Self> {
+        let text = std::fs::read_to_string(path).map_err(|e| {
+            file_err(
+                path,
+                format!("{e}; a policy directory is what `robust-wam export` writes"),
+            )
+        })?;
+        serde_json::from_str(&text).map_err(|e| file_err(path, e))
+    }
+
+    /// Write `policy.json` atomically.
+    pub fn write(&self, path: &Path) -> Result<()> {
+        let text = serde_json::to_string_pretty(self).map_err(|e| file_err(path, e))?;
+        crate::util::atomic_write(path, text.as_bytes()).map_err(|e| file_err(path, e))
+    }
+}
+
+/// Read a FastWAM model config (YAML).
+pub fn read_model_config(path: &Path) -> Result<FastWamConfig> {
+    let text = std::fs::read_to_string(path).map_err(|e| file_err(path, e))?;
+    serde_yaml::from_str(&text).map_err(|e| file_err(path, e))
+}
+
+/// Load the Wan2.2 VAE encoder from `.safetensors` (our fixture layout: only `model.*` keys are
+/// taken when present) or the original `Wan2.2_VAE.pth` (a torch state dict, keys without the
+/// `model.` prefix); decoder tensors are ignored, everything else is strict.
+pub fn load_vae(path: &Path, cfg: &VaeConfig, device: &Device) -> Result<WanVaeEncoder> {
+    let ext = path.extension().and_then(|e| e.to_str()).unwrap_or("");
+    let raw: HashMap<String, Tensor> = match ext {
+        "safetensors" => candle_core::safetensors::load(path, &Device::Cpu)
+            .map_err(|e| file_err(path, format!("not a readable safetensors file: {e}")))?,
+        "pth" | "pt" | "bin" => candle_core::pickle::read_all_with_key(path, None)
+            .map_err(|e| file_err(path, format!("not a readable torch state dict: {e}")))?
+            .into_iter()
+            .collect(),
+        _ => {
+            return Err(file_err(
+                path,
+                "the VAE must be a .safetensors or a .pth (Wan2.2_VAE.pth) file",
+            ))
+        }
+    };
+    let has_prefix = raw.keys().any(|k| k.starts_with("model."));
+    let w: HashMap<String, Tensor> = raw
+        .into_iter()
+        .filter(|(k, _)| !has_prefix || k.starts_with("model."))
+        .collect();
+    Ok(WanVaeEncoder::from_tensors(
+        cfg,
+        w,
+        &path.display().to_string(),
+        device,
+    )?)
+}
+
+/// Images `[n frames][C cameras]` → pixels `[3, n, H, W·C]` in [−1, 1] (row-major `Vec`), each
+/// camera resized to `[H, W]` with the bilinear (`Triangle`) filter when its size differs, the
+/// cameras side by side.
+pub fn frames_to_pixels(frames: &[Vec<RgbImage>], image_size: [usize; 2]) -> Vec<f32> {
+    let [h, w] = image_size;
+    let n = frames.len();
+    let c = frames.first().map_or(0, Vec::len);
+    let mut buf = vec![0f32; 3 * n * h * w * c];
+    for (fi, cams) in frames.iter().enumerate() {
+        for (ci, img) in cams.iter().enumerate() {
+            let resized;
+            let img = if img.width() as usize != w || img.height() as usize != h {
+                resized = image::imageops::resize(
+                    img,
+                    w as u32,
+                    h as u32,
+                    image::imageops::FilterType::Triangle,
+                );
+                &resized
+            } else {
+                img
+            };
+            for (x, y, p) in img.enumerate_pixels() {
+                for ch in 0..3 {
+                    let o = ((ch * n + fi) * h + y as usize) * (w * c) + ci * w + x as usize;
+                    buf[o] = p.0[ch] as f32 / 255.0 * 2.0 - 1.0;
+                }
+            }
+        }
+    }
+    buf
+}
+
+/// `[B, L, a]` noise: `N(0, 1)` from `StdRng(seed)` (Box–Muller, row-major).
+pub fn seeded_noise(seed: u64, dims: (usize, usize, usize), device: &Device) -> Result<Tensor> {
+    let mut rng = StdRng::seed_from_u64(seed);
+    let n = dims.0 * dims.1 * dims.2;
+    let v: Vec<f32> = (0..n)
+        .map(|_| crate::wam::fastwam::normal(&mut rng))
+        .collect();
+    Ok(Tensor::from_vec(v, dims, device)?)
+}
+
+/// One observation for [`Policy::infer`].
+#[derive(Debug, Clone)]
+pub struct PolicyInput {
+    /// One image per camera of [`Policy::cameras`] (RGB, any size: resized like training).
+    pub images: BTreeMap<String, RgbImage>,
+    /// The raw (un-normalised) proprio row, [`Policy::state_dim`] values.
+    pub state: Vec<f32>,
+    /// The task instruction (templated by the text source as in training).
+    pub prompt: String,
+    /// Seed of the initial noise (the reference's closed loop uses 42 on every call).
+    pub seed: u64,
+}
+
+/// What [`Policy::infer`] returns.
+#[derive(Debug, Clone)]
+pub struct PolicyOutput {
+    /// `[horizon, action_dim]` row-major, de-normalised with the action statistics.
+    pub actions: Vec<f32>,
+    /// `[horizon, action_dim]` in the model's normalised action space.
+    pub actions_normalized: Vec<f32>,
+    /// Action steps L.
+    pub horizon: usize,
+    /// Action dimensions a.
+    pub action_dim: usize,
+}
+
+/// A loaded policy: the WAM, its queries, the VAE, the text source and the statistics.
+pub struct Policy {
+    model: FastWam,
+    model_config: FastWamConfig,
+    extra: Option<ExtraActionTokens>,
+    vae: WanVaeEncoder,
+    text: TextContext,
+    spec: PolicySpec,
+    steps: usize,
+    device: Device,
+    source: PathBuf,
+}
+
+/// What to override when loading a policy.
+#[derive(Debug, Clone, Default)]
+pub struct PolicyOptions {
+    /// Use these VAE weights instead of `policy.json`'s path.
+    pub vae: Option<PathBuf>,
+    /// Encode prompts on the fly with this umT5 encoder (a directory or weights file; the
+    /// tokenizer is looked for beside it) instead of the run's text source.
+    pub text_encoder: Option<PathBuf>,
+    /// Sampler steps (default: the model config's `num_inference_steps`).
+    pub steps: Option<usize>,
+}
+
+/// The queries' action-step positions from `robust_wam.json`.
+fn read_positions(path: &Path, k: usize) -> Result<Vec<Option<f64>>> {
+    let text = std::fs::read_to_string(path).map_err(|e| {
+        file_err(
+            path,
+            format!("{e}; the weights hold robust_wam.queries, so the export needs this file"),
+        )
+    })?;
+    let v: serde_json::Value = serde_json::from_str(&text).map_err(|e| file_err(path, e))?;
+    let pos = v["positions"]
+        .as_array()
+        .ok_or_else(|| file_err(path, "no `positions` array"))?;
+    if pos.len() != k {
+        return Err(file_err(
+            path,
+            format!("{} positions for {k} queries in the weights", pos.len()),
+        ));
+    }
+    pos.iter()
+        .map(|p| {
+            if p.is_null() {
+                Ok(None)
+            } else {
+                p.as_f64()
+                    .map(Some)
+                    .ok_or_else(|| file_err(path, format!("position {p} is not a number")))
+            }
+        })
+        .collect()
+}
+
+impl Policy {
+    /// Load a policy directory written by `robust-wam export` (f32).
+    pub fn load(dir: &Path, device: &Device) -> Result<Self> {
+        Self::load_with(dir, device, &PolicyOptions::default())
+    }
+
+    /// [`Policy::load`] with overrides.
+    pub fn load_with(dir: &Path, device: &Device, opts: &PolicyOptions) -> Result<Self> {
+        let spec = PolicySpec::read(&dir.join(POLICY_JSON))?;
+        let mcfg = read_model_config(&dir.join(MODEL_CONFIG))?;
+        let wp = dir.join(MODEL_WEIGHTS);
+        let mut tensors: HashMap<String, Tensor> =
+            candle_core::safetensors::load(&wp, device).map_err(|e| file_err(&wp, e))?;
+        let queries = tensors.remove(KEY_QUERIES);
+        let model = FastWam::from_tensors(
+            &mcfg,
+            tensors,
+            &wp.display().to_string(),
+            device,
+            DType::F32,
+        )?;
+        let extra = match queries {
+            Some(q) => {
+                let (k, d) = q.dims2()?;
+                if d != model.action_width() {
+                    return Err(file_err(
+                        &wp,
+                        format!(
+                            "{KEY_QUERIES} is [{k}, {d}] but the action stream is {} wide",
+                            model.action_width()
+                        ),
+                    ));
+                }
+                let positions = read_positions(&dir.join(ROBUST_JSON), k)?;
+                Some(ExtraActionTokens {
+                    tokens: q.to_dtype(DType::F32)?.unsqueeze(0)?, // [1, K, d]
+                    positions,
+                })
+            }
+            None => None,
+        };
+        Self::assemble(model, mcfg, extra, spec, dir, device, opts)
+    }
+
+    /// A policy from parts already in memory (a training-time model and its queries).
+    pub fn assemble(
+        model: FastWam,
+        model_config: FastWamConfig,
+        extra: Option<ExtraActionTokens>,
+        spec: PolicySpec,
+        source: &Path,
+        device: &Device,
+        opts: &PolicyOptions,
+    ) -> Result<Self> {
+        if spec.family != "fastwam" {
+            return Err(file_err(
+                &source.join(POLICY_JSON),
+                format!("family `{}`: only fastwam is supported", spec.family),
+            ));
+        }
+        let vae_path = opts.vae.clone().unwrap_or_else(|| spec.vae.clone());
+        let vae = load_vae(&vae_path, &spec.vae_config, device).map_err(|e| match e {
+            PolicyError::File { path, msg } => PolicyError::File {
+                path,
+                msg: format!("{msg} (the VAE named in policy.json; pass --vae to use another)"),
+            },
+            o => o,
+        })?;
+        let text = match &opts.text_encoder {
+            Some(p) => TextContext::encoder(p, spec.text.context_len(), device)?,
+            None => TextContext::from_spec(&spec.text, device)?,
+        };
+        let dim = model_config.video_dit_config.text_dim;
+        if text.dim() != Some(dim) && text.dim().is_some() {
+            return Err(PolicyError::Input(format!(
+                "the text source gives {}-wide context, the model expects text_dim {dim}",
+                text.dim().unwrap_or(0)
+            )));
+        }
+        if spec.state_stats.dim() != model_config.proprio_dim {
+            return Err(file_err(
+                &source.join(POLICY_JSON),
+                format!(
+                    "state_stats has {} dims, the model's proprio_dim is {}",
+                    spec.state_stats.dim(),
+                    model_config.proprio_dim
+                ),
+            ));
+        }
+        if spec.action_stats.dim() != model.action_dim() {
+            return Err(file_err(
+                &source.join(POLICY_JSON),
+                format!(
+                    "action_stats has {} dims, the model's action_dim is {}",
+                    spec.action_stats.dim(),
+                    model.action_dim()
+                ),
+            ));
+        }
+        let steps = opts.steps.unwrap_or(model_config.num_inference_steps);
+        Ok(Self {
+            model,
+            model_config,
+            extra,
+            vae,
+            text,
+            spec,
+            steps,
+            device: device.clone(),
+            source: source.to_path_buf(),
+        })
+    }
+
+    /// The cameras an observation must provide, in the model's order.
+    pub fn cameras(&self) -> &[String] {
+        &self.spec.video_cameras
+    }
+
+    /// Proprio width.
+    pub fn state_dim(&self) -> usize {
+        self.spec.state_stats.dim()
+    }
+
+    /// Action steps L.
+    pub fn horizon(&self) -> usize {
+        self.model.action_horizon()
+    }
+
+    /// Action dimensions a.
+    pub fn action_dim(&self) -> usize {
+        self.model.action_dim()
+    }
+
+    /// Number of query tokens (0 for a baseline / base model).
+    pub fn num_queries(&self) -> usize {
+        self.extra.as_ref().map_or(0, ExtraActionTokens::len)
+    }
+
+    /// The spec (`policy.json`).
+    pub fn spec(&self) -> &PolicySpec {
+        &self.spec
+    }
+
+    /// The model.
+    pub fn model(&self) -> &FastWam {
+        &self.model
+    }
+
+    /// The query tokens, if any.
+    pub fn extra(&self) -> Option<&ExtraActionTokens> {
+        self.extra.as_ref()
+    }
+
+    /// Sampler steps.
+    pub fn steps(&self) -> usize {
+        self.steps
+    }
+
+    /// What a client needs to know (served as openpi's metadata map).
+    pub fn metadata(&self) -> serde_json::Value {
+        serde_json::json!({
+            "family": self.spec.family,
+            "source": self.source.display().to_string(),
+            "cameras": self.spec.video_cameras,
+            "image_size": self.spec.image_size,
+            "state_dim": self.state_dim(),
+            "action_horizon": self.horizon(),
+            "action_dim": self.action_dim(),
+            "num_queries": self.num_queries(),
+            "num_inference_steps": self.steps,
+            "text": self.text.describe(),
+        })
+    }
+
+    /// The model inputs of one observation.
+    ///
+    /// # Shapes
+    /// → first-frame latents `[1, z, 1, H/16, W·C/16]`, context `[1, text_len, text_dim]`,
+    /// proprio `[1, P]`.
+    pub fn observation(&self, input: &PolicyInput) -> Result<FastWamObservation> {
+        let mut row = vec![];
+        for cam in &self.spec.video_cameras {
+            let img = input.images.get(cam).ok_or_else(|| {
+                PolicyError::Input(format!(
+                    "no image for camera `{cam}` (the policy needs {:?}; got {:?})",
+                    self.spec.video_cameras,
+                    input.images.keys().collect::<Vec<_>>()
+                ))
+            })?;
+            row.push(img.clone());
+        }
+        if input.state.len() != self.state_dim() {
+            return Err(PolicyError::Input(format!(
+                "state has {} values, the policy expects {} (`{}`)",
+                input.state.len(),
+                self.state_dim(),
+                self.spec.state_key
+            )));
+        }
+        if let Some(i) = input.state.iter().position(|x| !x.is_finite()) {
+            return Err(PolicyError::Input(format!(
+                "state[{i}] = {} is not finite",
+                input.state[i]
+            )));
+        }
+        let [h, w] = self.spec.image_size;
+        let c = row.len();
+        let pix = frames_to_pixels(&[row], self.spec.image_size);
+        let image = Tensor::from_vec(pix, (1, 3, 1, h, w * c), &self.device)?.squeeze(2)?; // [1, 3, H, W·C]
+        let first_frame_latents = self.vae.encode_image(&image)?; // [1, z, 1, h, w]
+        let context = self.text.context(&input.prompt)?.unsqueeze(0)?; // [1, L', D]
+        let l = context.dim(1)?;
+        let context_mask = Tensor::ones((1, l), DType::U8, &self.device)?;
+        let p: Vec<f32> = input
+            .state
+            .iter()
+            .enumerate()
+            .map(|(i, &x)| self.spec.state_stats.normalize(x, i))
+            .collect();
+        let proprio = Tensor::from_vec(p, (1, self.state_dim()), &self.device)?;
+        Ok(FastWamObservation {
+            first_frame_latents,
+            context,
+            context_mask,
+            proprio,
+        })
+    }
+
+    /// Sample normalised actions `[1, L, a]` for model inputs and noise `[1, L, a]`.
+    pub fn sample(&self, obs: &FastWamObservation, noise: &Tensor) -> Result<Tensor> {
+        Ok(self
+            .model
+            .sample_actions(obs, noise, self.steps, self.extra.as_ref())?)
+    }
+
+    /// Sample an action chunk for one observation: a pure function of the input (no state is
+    /// kept between calls).
+    pub fn infer(&self, input: &PolicyInput) -> Result<PolicyOutput> {
+        let obs = self.observation(input)?;
+        let (l, a) = (self.horizon(), self.action_dim());
+        let noise = seeded_noise(input.seed, (1, l, a), &self.device)?;
+        let x = self.sample(&obs, &noise)?; // [1, L, a]
+        let norm: Vec<f32> = x.flatten_all()?.to_vec1()?;
+        let actions = norm
+            .iter()
+            .enumerate()
+            .map(|(i, &v)| self.spec.action_stats.denormalize(v, i % a))
+            .collect();
+        Ok(PolicyOutput {
+            actions,
+            actions_normalized: norm,
+            horizon: l,
+            action_dim: a,
+        })
+    }
+
+    /// The model config.
+    pub fn model_config(&self) -> &FastWamConfig {
+        &self.model_config
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn minmax_round_trips_and_handles_flat_dims() {
+        let s = MinMax::of(&[0.0, 5.0, 2.0, 5.0, 4.0, 5.0], 2);
+        assert_eq!(s.min, vec![0.0, 5.0]);
+        assert_eq!(s.max, vec![4.0, 5.0]);
+        assert_eq!(s.normalize(2.0, 0), 0.0);
+        assert_eq!(s.normalize(4.0, 0), 1.0);
+        assert_eq!(s.normalize(100.0, 0), 5.0); // clamped
+        assert_eq!(s.normalize(5.5, 1), 0.5); // flat dim: x − min
+        for x in [0.0f32, 1.3, 4.0] {
+            assert!((s.denormalize(s.normalize(x, 0), 0) - x).abs() < 1e-6);
+        }
+        assert_eq!(s.denormalize(0.5, 1), 5.5);
+    }
+
+    #[test]
+    fn pixels_are_side_by_side_in_minus_one_one() {
+        let a = RgbImage::from_pixel(2, 2, image::Rgb([255, 0, 0]));
+        let b = RgbImage::from_pixel(2, 2, image::Rgb([0, 255, 0]));
+        let p = frames_to_pixels(&[vec![a, b]], [2, 2]); // [3, 1, 2, 4]
+        assert_eq!(p.len(), 3 * 2 * 4);
+        assert_eq!(&p[0..4], &[1.0, 1.0, -1.0, -1.0]); // R, row 0: cam a | cam b
+        assert_eq!(&p[8..12], &[-1.0, -1.0, 1.0, 1.0]); // G, row 0
+    }
+
+    #[test]
+    fn noise_is_reproducible() {
+        let a = seeded_noise(42, (1, 3, 2), &Device::Cpu).unwrap();
+        let b = seeded_noise(42, (1, 3, 2), &Device::Cpu).unwrap();
+        let c = seeded_noise(43, (1, 3, 2), &Device::Cpu).unwrap();
+        let v = |t: &Tensor| t.flatten_all().unwrap().to_vec1::<f32>().unwrap();
+        assert_eq!(v(&a), v(&b));
+        assert_ne!(v(&a), v(&c));
+    }
+}

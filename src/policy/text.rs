@@ -1,0 +1,218 @@
+//! The text context of a task string, the same way in training and at inference:
+//! - `stand_in`: a deterministic `N(0, 1)` matrix per task string (seeded by its SHA-256), for
+//!   datasets without umT5 embeddings — named as such in every saved config;
+//! - `umt5_cache`: FastWAM's precomputed umT5 cache (`encode-text` or the reference's script),
+//!   padded rows zeroed;
+//! - an on-the-fly umT5 encoder (`predict --text-encoder`), FastWAM's `encode_prompt`.
+
+use std::collections::HashMap;
+use std::path::{Path, PathBuf};
+use std::sync::Mutex;
+
+use candle_core::{DType, Device, Tensor};
+use rand::rngs::StdRng;
+use rand::SeedableRng;
+use serde::{Deserialize, Serialize};
+
+use crate::text::{load_cached_context, FastWamTextEncoder, TextError};
+
+/// Where a run's text context comes from (stored in `policy.json`).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(tag = "kind", rename_all = "snake_case", deny_unknown_fields)]
+pub enum TextSpec {
+    /// The deterministic stand-in (NOT umT5): `[context_len, dim]` N(0, 1) values from
+    /// `StdRng` seeded by the first 8 bytes of SHA-256 of the task string.
+    StandIn {
+        /// Rows.
+        context_len: usize,
+        /// Width (the model's text_dim).
+        dim: usize,
+    },
+    /// FastWAM's umT5 cache directory.
+    Umt5Cache {
+        /// The cache directory (absolute).
+        dir: PathBuf,
+        /// Rows (128 for FastWAM).
+        context_len: usize,
+        /// The encoder id in the file names (`wan22ti2v5b`).
+        enc_id: String,
+    },
+}
+
+impl TextSpec {
+    /// Rows of the context.
+    pub fn context_len(&self) -> usize {
+        match self {
+            Self::StandIn { context_len, .. } | Self::Umt5Cache { context_len, .. } => *context_len,
+        }
+    }
+}
+
+/// The stand-in context of a task string: `[text_len, text_dim]` row-major.
+pub fn text_stand_in(task: &str, text_len: usize, text_dim: usize) -> Vec<f32> {
+    let h = crate::util::sha256_bytes(task.as_bytes());
+    let seed = u64::from_str_radix(&h[..16], 16).expect("hex");
+    let mut rng = StdRng::seed_from_u64(seed);
+    (0..text_len * text_dim)
+        .map(|_| {
+            use rand::Rng;
+            let u1: f64 = 1.0 - rng.gen::<f64>();
+            let u2: f64 = rng.gen::<f64>();
+            ((-2.0 * u1.ln()).sqrt() * (2.0 * std::f64::consts::PI * u2).cos()) as f32
+        })
+        .collect()
+}
+
+enum Kind {
+    StandIn {
+        len: usize,
+        dim: usize,
+    },
+    Cache {
+        dir: PathBuf,
+        len: usize,
+        enc_id: String,
+    },
+    Encoder(Box<FastWamTextEncoder>),
+}
+
+/// Makes (and memoises) the f32 context `[context_len, dim]` of task strings.
+pub struct TextContext {
+    kind: Kind,
+    device: Device,
+    memo: Mutex<HashMap<String, Tensor>>,
+}
+
+impl TextContext {
+    /// From a spec.
+    pub fn from_spec(spec: &TextSpec, device: &Device) -> Result<Self, TextError> {
+        let kind = match spec {
+            TextSpec::StandIn { context_len, dim } => Kind::StandIn {
+                len: *context_len,
+                dim: *dim,
+            },
+            TextSpec::Umt5Cache {
+                dir,
+                context_len,
+                enc_id,
+            } => {
+                if !dir.is_dir() {
+                    return Err(TextError::NotFound {
+                        what: "the umT5 text-embedding cache directory".into(),
+                        path: dir.clone(),
+                        hint: "run `robust-wam encode-text --dataset DATASET --text-encoder DIR \
+                               --out DIR` or point data.text.dir at the reference's cache"
+                            .into(),
+                    });
+                }
+                Kind::Cache {
+                    dir: dir.clone(),
+                    len: *context_len,
+                    enc_id: enc_id.clone(),
+                }
+            }
+        };
+        Ok(Self {
+            kind,
+            device: device.clone(),
+            memo: Mutex::new(HashMap::new()),
+        })
+    }
+
+    /// An on-the-fly umT5 encoder (f32) at `path` (directory or weights file, tokenizer beside
+    /// it) with `context_len` rows.
+    pub fn encoder(path: &Path, context_len: usize, device: &Device) -> Result<Self, TextError> {
+        let enc = FastWamTextEncoder::open(path, None, context_len, DType::F32, device)?;
+        Ok(Self {
+            kind: Kind::Encoder(Box::new(enc)),
+            device: device.clone(),
+            memo: Mutex::new(HashMap::new()),
+        })
+    }
+
+    /// The context width when known without reading a file.
+    pub fn dim(&self) -> Option<usize> {
+        match &self.kind {
+            Kind::StandIn { dim, .. } => Some(*dim),
+            Kind::Cache { .. } => None,
+            Kind::Encoder(e) => Some(e.encoder().config().dim),
+        }
+    }
+
+    /// A one-line description (logs, metadata).
+    pub fn describe(&self) -> String {
+        match &self.kind {
+            Kind::StandIn { len, dim } => {
+                format!("stand_in (deterministic N(0,1) per task string, NOT umT5) [{len}, {dim}]")
+            }
+            Kind::Cache { dir, len, enc_id } => {
+                format!("umt5_cache {} (len {len}, enc_id {enc_id})", dir.display())
+            }
+            Kind::Encoder(e) => format!("umt5 encoder {}", e.weights_path().display()),
+        }
+    }
+
+    /// The f32 context of `task` (the raw task string; FastWAM's template is applied by the
+    /// cache and encoder kinds).
+    ///
+    /// # Shapes
+    /// → `[context_len, dim]`.
+    pub fn context(&self, task: &str) -> Result<Tensor, TextError> {
+        if let Some(t) = self.memo.lock().expect("text memo").get(task) {
+            return Ok(t.clone());
+        }
+        let t = match &self.kind {
+            Kind::StandIn { len, dim } => {
+                Tensor::from_vec(text_stand_in(task, *len, *dim), (*len, *dim), &self.device)?
+            }
+            Kind::Cache { dir, len, enc_id } => {
+                load_cached_context(dir, task, *len, enc_id, &self.device)?
+            }
+            Kind::Encoder(e) => e
+                .encode_tasks(&[task.to_string()])?
+                .squeeze(0)?
+                .to_dtype(DType::F32)?,
+        };
+        self.memo
+            .lock()
+            .expect("text memo")
+            .insert(task.to_string(), t.clone());
+        Ok(t)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn stand_in_is_deterministic_per_task() {
+        let spec = TextSpec::StandIn {
+            context_len: 3,
+            dim: 4,
+        };
+        let t = TextContext::from_spec(&spec, &Device::Cpu).unwrap();
+        let a = t.context("open the drawer").unwrap();
+        assert_eq!(a.dims(), &[3, 4]);
+        let v = |x: &Tensor| x.flatten_all().unwrap().to_vec1::<f32>().unwrap();
+        assert_eq!(v(&a), text_stand_in("open the drawer", 3, 4));
+        assert_ne!(v(&a), v(&t.context("close the drawer").unwrap()));
+    }
+
+    #[test]
+    fn missing_cache_dir_is_named() {
+        let spec = TextSpec::Umt5Cache {
+            dir: "/nonexistent/cache".into(),
+            context_len: 128,
+            enc_id: "wan22ti2v5b".into(),
+        };
+        let e = TextContext::from_spec(&spec, &Device::Cpu)
+            .err()
+            .unwrap()
+            .to_string();
+        assert!(
+            e.contains("/nonexistent/cache") && e.contains("encode-text"),
+            "{e}"
+        );
+    }
+}
