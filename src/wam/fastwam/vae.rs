@@ -1,6 +1,6 @@
 //! The Wan2.2 VAE **encoder** (`wan_video_vae.py::WanVideoVAE38` / `VideoVAE38_` /
 //! `Encoder3d_38`) with FastWAM's latent normalisation. Frozen: inference only, so it may use
-//! candle's conv2d (the causal conv3d is built from per-time-tap conv2d calls).
+//! an im2col + GEMM conv2d (the causal conv3d is built from per-time-tap 2-D convolutions).
 //!
 //! Keys (`model.` prefix as in the reference state dict; the raw `Wan2.2_VAE.safetensors` lacks
 //! it): `model.encoder.conv1`, `model.encoder.downsamples.{i}.downsamples.{j}` (ResidualBlock
@@ -196,6 +196,11 @@ fn time_taps_conv(
     pad: usize,
     stride: usize,
 ) -> Result<Tensor> {
+    if xs.device().is_cpu() && xs.dtype() == DType::F32 {
+        let o = weight.dim(0)?;
+        return conv3d_gemm(xs, weight, t_stride, pad, stride)?
+            .broadcast_add(&bias.reshape((1, o, 1, 1, 1))?);
+    }
     let (b, c, t, h, w) = xs.dims5()?;
     let t_out = (t - kt) / t_stride + 1;
     let o = weight.dim(0)?;
@@ -221,6 +226,96 @@ fn time_taps_conv(
     y.reshape((b, t_out, o, ho, wo))?
         .permute((0, 2, 1, 3, 4))?
         .contiguous()
+}
+
+/// Elements of one im2col chunk (256 MB of f32): bounds the memory of [`conv2d_gemm`].
+const IM2COL_CHUNK: usize = 64 << 20;
+
+/// 2-D convolution (no bias, dilation 1): [`conv3d_gemm`] with one time tap on the CPU,
+/// `Tensor::conv2d` elsewhere.
+///
+/// # Shapes
+/// `xs [N, C, H, W]`, `k [O, C, kh, kw]` → `[N, O, (H + 2p − kh)/s + 1, (W + 2p − kw)/s + 1]`.
+fn conv2d_gemm(xs: &Tensor, k: &Tensor, pad: usize, stride: usize) -> Result<Tensor> {
+    if !xs.device().is_cpu() || xs.dtype() != DType::F32 {
+        return xs.conv2d(k, pad, stride, 1, 1);
+    }
+    conv3d_gemm(&xs.unsqueeze(2)?, &k.unsqueeze(2)?, 1, pad, stride)?.squeeze(2)
+}
+
+/// 3-D convolution without time padding (the caller pads time causally), spatial zero padding
+/// `pad`, time stride `ts`, spatial stride `s`, no bias, on the CPU in f32: im2col + one GEMM
+/// per chunk of output frames. The input is moved to NTHWC once; the columns
+/// `[B·To·Ho·Wo, kt·kh·kw·C]` are gathered as contiguous channel runs (spatial padding by index,
+/// never materialised) and multiplied by the kernel `[kt·kh·kw·C, O]`. Several times faster
+/// than per-tap candle conv2d calls at VAE shapes; the same numbers up to summation order.
+///
+/// # Shapes
+/// `xs [B, C, T, H, W]`, `k [O, C, kt, kh, kw]` →
+/// `[B, O, (T − kt)/ts + 1, (H + 2p − kh)/s + 1, (W + 2p − kw)/s + 1]`.
+fn conv3d_gemm(xs: &Tensor, k: &Tensor, ts: usize, pad: usize, s: usize) -> Result<Tensor> {
+    use rayon::prelude::*;
+    let (b, c, t, h, w) = xs.dims5()?;
+    let (o, ci, kt, kh, kw) = k.dims5()?;
+    if ci != c || t < kt {
+        candle_core::bail!(
+            "conv3d_gemm: input [{b}, {c}, {t}, {h}, {w}] does not fit kernel {:?}",
+            k.dims()
+        );
+    }
+    let to = (t - kt) / ts + 1;
+    let (ho, wo) = ((h + 2 * pad - kh) / s + 1, (w + 2 * pad - kw) / s + 1);
+    let x: Vec<f32> = xs.permute((0, 2, 3, 4, 1))?.flatten_all()?.to_vec1()?; // [B, T, H, W, C]
+    let kmat = k
+        .permute((0, 2, 3, 4, 1))?
+        .reshape((o, kt * kh * kw * c))?
+        .t()?
+        .contiguous()?; // [kt·kh·kw·C, O]
+    let row = kt * kh * kw * c;
+    let frames = b * to;
+    let chunk = (IM2COL_CHUNK / (ho * wo * row).max(1)).clamp(1, frames);
+    let mut outs = vec![];
+    for start in (0..frames).step_by(chunk) {
+        let m = chunk.min(frames - start);
+        let mut cols = vec![0f32; m * ho * wo * row];
+        cols.par_chunks_mut(wo * row)
+            .enumerate()
+            .for_each(|(r, out_row)| {
+                let f = start + r / ho; // output frame b·To + t_o
+                let (bi, t0, y) = (f / to, (f % to) * ts, r % ho);
+                for xo in 0..wo {
+                    let dst = &mut out_row[xo * row..(xo + 1) * row];
+                    for dt in 0..kt {
+                        for dh in 0..kh {
+                            let iy = (y * s + dh) as isize - pad as isize;
+                            if iy < 0 || iy >= h as isize {
+                                continue;
+                            }
+                            for dw in 0..kw {
+                                let ix = (xo * s + dw) as isize - pad as isize;
+                                if ix < 0 || ix >= w as isize {
+                                    continue;
+                                }
+                                let src =
+                                    (((bi * t + t0 + dt) * h + iy as usize) * w + ix as usize) * c;
+                                let d = ((dt * kh + dh) * kw + dw) * c;
+                                dst[d..d + c].copy_from_slice(&x[src..src + c]);
+                            }
+                        }
+                    }
+                }
+            });
+        let cols = Tensor::from_vec(cols, (m * ho * wo, row), xs.device())?;
+        outs.push(cols.matmul(&kmat)?); // [m·Ho·Wo, O]
+    }
+    let y = if outs.len() == 1 {
+        outs.remove(0)
+    } else {
+        Tensor::cat(&outs, 0)?
+    };
+    y.reshape((b, to, ho, wo, o))?
+        .permute((0, 4, 1, 2, 3))?
+        .contiguous() // [B, O, To, Ho, Wo]
 }
 
 /// `x / max(‖x‖₂ over channels, 1e−12) · sqrt(C) · gamma` (channel-first).
@@ -297,7 +392,7 @@ impl Downsample {
         let (b, c, t, h, w) = xs.dims5()?;
         let frames = xs.permute((0, 2, 1, 3, 4))?.reshape((b * t, c, h, w))?;
         let frames = frames.pad_with_zeros(2, 0, 1)?.pad_with_zeros(3, 0, 1)?;
-        let y = frames.conv2d(&self.weight, 0, 2, 1, 1)?;
+        let y = conv2d_gemm(&frames, &self.weight, 0, 2)?;
         let y = y.broadcast_add(&self.bias.reshape((1, c, 1, 1))?)?;
         let (_, _, ho, wo) = y.dims4()?;
         let y = y
@@ -543,5 +638,117 @@ impl WanVaeEncoder {
     /// Encode one image `[B, 3, H, W]` as a 1-frame video → `[B, z, 1, H/16, W/16]`.
     pub fn encode_image(&self, image: &Tensor) -> Result<Tensor> {
         Ok(self.encode(&image.unsqueeze(2)?)?.latents)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn conv2d_gemm_matches_candle_conv2d() {
+        let dev = Device::Cpu;
+        let mut rng = <rand::rngs::StdRng as rand::SeedableRng>::seed_from_u64(7);
+        let mut r = |dims: &[usize]| {
+            let n: usize = dims.iter().product();
+            let v: Vec<f32> = (0..n)
+                .map(|_| crate::wam::fastwam::normal(&mut rng))
+                .collect();
+            Tensor::from_vec(v, dims, &dev).unwrap()
+        };
+        for (n, c, h, w, o, k, p, s) in [
+            (3, 5, 7, 9, 4, 3, 1, 1),
+            (2, 4, 8, 6, 3, 3, 0, 2),
+            (1, 3, 9, 9, 2, 3, 0, 2),
+            (2, 6, 5, 5, 7, 1, 0, 1),
+        ] {
+            let x = r(&[n, c, h, w]);
+            let kk = r(&[o, c, k, k]);
+            let want = x.conv2d(&kk, p, s, 1, 1).unwrap();
+            let got = conv2d_gemm(&x, &kk, p, s).unwrap();
+            assert_eq!(want.dims(), got.dims());
+            let d = (want - got)
+                .unwrap()
+                .abs()
+                .unwrap()
+                .flatten_all()
+                .unwrap()
+                .max(0)
+                .unwrap()
+                .to_scalar::<f32>()
+                .unwrap();
+            assert!(d < 1e-4, "{n} {c} {h} {w} {o} {k} {p} {s}: {d}");
+        }
+    }
+}
+
+#[cfg(test)]
+mod conv3d_tests {
+    use super::*;
+
+    /// The CPU GEMM conv3d against the per-tap candle conv2d path it replaces.
+    #[test]
+    fn conv3d_gemm_matches_per_tap_conv2d() {
+        let dev = Device::Cpu;
+        let mut rng = <rand::rngs::StdRng as rand::SeedableRng>::seed_from_u64(9);
+        let mut r = |dims: &[usize]| {
+            let n: usize = dims.iter().product();
+            let v: Vec<f32> = (0..n)
+                .map(|_| crate::wam::fastwam::normal(&mut rng))
+                .collect();
+            Tensor::from_vec(v, dims, &dev).unwrap()
+        };
+        for (b, c, t, h, w, o, kt, k, ts, p, s) in [
+            (2, 3, 5, 6, 7, 4, 3, 3, 1, 1, 1),
+            (1, 4, 7, 5, 5, 3, 3, 1, 2, 0, 1),
+            (2, 2, 3, 8, 8, 2, 1, 3, 1, 0, 2),
+        ] {
+            let x = r(&[b, c, t, h, w]);
+            let kk = r(&[o, c, kt, k, k]);
+            let got = conv3d_gemm(&x, &kk, ts, p, s).unwrap();
+            let to = (t - kt) / ts + 1;
+            let mut acc: Option<Tensor> = None;
+            for dt in 0..kt {
+                let idx: Vec<u32> = (0..to).map(|i| (i * ts + dt) as u32).collect();
+                let idx = Tensor::new(idx.as_slice(), &dev).unwrap();
+                let f = x
+                    .index_select(&idx, 2)
+                    .unwrap()
+                    .permute((0, 2, 1, 3, 4))
+                    .unwrap();
+                let f = f.reshape((b * to, c, h, w)).unwrap();
+                let kd = kk
+                    .narrow(2, dt, 1)
+                    .unwrap()
+                    .squeeze(2)
+                    .unwrap()
+                    .contiguous()
+                    .unwrap();
+                let y = f.conv2d(&kd, p, s, 1, 1).unwrap();
+                acc = Some(match acc {
+                    None => y,
+                    Some(a) => (a + y).unwrap(),
+                });
+            }
+            let y = acc.unwrap();
+            let (_, _, ho, wo) = y.dims4().unwrap();
+            let want = y
+                .reshape((b, to, o, ho, wo))
+                .unwrap()
+                .permute((0, 2, 1, 3, 4))
+                .unwrap();
+            assert_eq!(want.dims(), got.dims());
+            let d = (want - got)
+                .unwrap()
+                .abs()
+                .unwrap()
+                .flatten_all()
+                .unwrap()
+                .max(0)
+                .unwrap()
+                .to_scalar::<f32>()
+                .unwrap();
+            assert!(d < 1e-4, "{d}");
+        }
     }
 }
