@@ -15,7 +15,9 @@ use crate::robust::RobustParams;
 use crate::targets::Targets;
 use crate::train::config::{DataFacts, FinetuneConfig, TextSource};
 use crate::train::data::{LeRobotSource, SourceSpec};
+use crate::train::prefetch::Prefetch;
 use crate::train::run::{RunDir, RunMode};
+use crate::train::trainer::BatchSource;
 use crate::train::trainer::{LoopConfig, Trainer};
 use crate::util::{parse_device, ProgressMode};
 use crate::wam::fastwam::config::FastWamConfig;
@@ -117,7 +119,7 @@ pub fn run(args: FinetuneArgs) -> anyhow::Result<()> {
         seed: cfg.train.seed,
     };
     let text = spec.text.clone();
-    let mut src = LeRobotSource::new(ds, targets, cfg.robust.clone(), vae, spec, device)?;
+    let mut inner = LeRobotSource::new(ds, targets, cfg.robust.clone(), vae, spec, device)?;
     // what inference needs: the statistics, cameras, text source and VAE (copied by export)
     let pspec = PolicySpec {
         family: cfg.model.family.clone(),
@@ -125,8 +127,8 @@ pub fn run(args: FinetuneArgs) -> anyhow::Result<()> {
         image_size: cfg.data.image_size,
         action_key: cfg.data.action_key.clone(),
         state_key: cfg.data.state_key.clone(),
-        action_stats: src.action_stats().clone(),
-        state_stats: src.state_stats().clone(),
+        action_stats: inner.action_stats().clone(),
+        state_stats: inner.state_stats().clone(),
         text,
         vae: vae_path,
         vae_config: vae_cfg,
@@ -134,6 +136,8 @@ pub fn run(args: FinetuneArgs) -> anyhow::Result<()> {
     };
     pspec.write(&run.root().join(POLICY_JSON))?;
     crate::util::atomic_write(&run.root().join(MODEL_CONFIG), mtext.as_bytes())?;
+    // frames, VAE latents and targets of the next micro-batches are prepared on a worker thread
+    let mut src = Prefetch::spawn(move |i| inner.get(i), cfg.data.prefetch);
     let lc = LoopConfig {
         steps: cfg.train.steps,
         grad_accum: cfg.train.grad_accum,

@@ -166,6 +166,13 @@ pub struct DataSection {
     /// 5]`): zeroed on padded action steps before normalising (`delta_action_dim_mask`).
     #[serde(default)]
     pub delta_action_dims: Vec<usize>,
+    /// Micro-batches prepared ahead on the data thread (≥ 1).
+    #[serde(default = "d_prefetch")]
+    pub prefetch: usize,
+}
+
+fn d_prefetch() -> usize {
+    2
 }
 
 /// `train:` — the loop.
