@@ -31,7 +31,8 @@ demo: build
 		--teacher tests/fixtures/dinov3/tiny_a \
 		--out runs/demo-targets
 
-## Benchmarks (release build): teacher throughput and memory vs PyTorch when present.
+## Benchmarks (release build): teacher, umT5 and FastWAM speed and memory vs PyTorch when present.
 bench:
 	$(CARGO) bench --bench teacher
 	$(CARGO) bench --bench umt5
+	$(CARGO) bench --bench fastwam

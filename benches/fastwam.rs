@@ -1,0 +1,457 @@
+//! FastWAM training step, 10-step action sampler and Robust-WAM overhead on CPU:
+//! `cargo bench --bench fastwam`.
+//!
+//! Random seeded weights (`FastWam::random`), f32, two configs:
+//! - `tiny`: configs/fastwam_tiny.yaml (the reference fixtures' config) with the fixtures'
+//!   geometry: B=2, latents [2,48,3,4,8] (Sv=24), T=8 actions, 8 text tokens + 1 proprio token;
+//! - `cpu`: configs/fastwam_bench_cpu.yaml (Dv 512 / Da 256, 4 heads × 128, ffn 2048/1024,
+//!   4 layers) with the LIBERO clip geometry: B=1, latents [1,48,3,14,28] (Sv=294), T=32
+//!   actions, 128 text tokens + 1 proprio token.
+//!
+//! For each config it times (median of `FASTWAM_BENCH_RUNS` runs after one warm-up, default
+//! 10 for tiny and 5 for cpu):
+//! - the training step as the trainer runs it: `model.draw` + `robust::training_step`
+//!   (forward + backward of the full L_WAM; the baseline ablation = no queries), and the same
+//!   with Robust-WAM queries: K = 16 (T_f = 8 future frames × C = 2 cameras, Δ = H / 8), linear
+//!   alignment head to d_z = 768 and L_align; baseline and Robust-WAM steps are interleaved so
+//!   machine load hits both alike; the overhead is printed in %;
+//! - the 10-step Euler action sampler (`WorldActionModel::sample_actions`, B=1, video KV cache);
+//! - peak RSS of each phase (VmHWM after resetting it through /proc/self/clear_refs) and its
+//!   growth over the RSS before the phase.
+//!
+//! With `FASTWAM_BENCH_PYTHON` (a python with torch, einops, pillow, rich, tqdm, transformers, imageio)
+//! and `FASTWAM_REF` (a checkout of github.com/yuantianyuan01/FastWAM) set, it runs
+//! scripts/bench_fastwam_torch.py on the same config and geometry with the same thread count and
+//! prints the ratios ours/torch. `FASTWAM_BENCH_CONFIGS=tiny` (or `cpu`) runs one config.
+
+use std::path::Path;
+use std::process::Command;
+use std::time::Instant;
+
+use candle_core::{DType, Device, Tensor};
+use rand::rngs::StdRng;
+use rand::SeedableRng;
+use robust_wam::robust::{self, Ablation, RobustConfig, RobustParams};
+use robust_wam::wam::fastwam::config::FastWamConfig;
+use robust_wam::wam::fastwam::{normal, FastWam, FastWamBatch, FastWamObservation};
+use robust_wam::wam::WorldActionModel;
+
+/// Batch geometry of one benchmark config.
+struct Geometry {
+    name: &'static str,
+    config: &'static str,
+    batch: usize,
+    latent_frames: usize,
+    latent_h: usize,
+    latent_w: usize,
+    text_len: usize,
+    default_runs: usize,
+}
+
+const GEOMETRIES: [Geometry; 2] = [
+    Geometry {
+        name: "tiny",
+        config: "configs/fastwam_tiny.yaml",
+        batch: 2,
+        latent_frames: 3,
+        latent_h: 4,
+        latent_w: 8,
+        text_len: 8,
+        default_runs: 10,
+    },
+    Geometry {
+        name: "cpu",
+        config: "configs/fastwam_bench_cpu.yaml",
+        batch: 1,
+        latent_frames: 3,
+        latent_h: 14,
+        latent_w: 28,
+        text_len: 128,
+        default_runs: 5,
+    },
+];
+
+/// Robust-WAM: K = T_F × cameras queries.
+const T_F: usize = 8;
+const CAMERAS: usize = 2;
+const D_Z: usize = 768;
+const SAMPLER_STEPS: usize = 10;
+
+fn proc_status_mb(key: &str) -> f64 {
+    std::fs::read_to_string("/proc/self/status")
+        .ok()
+        .and_then(|s| {
+            s.lines()
+                .find(|l| l.starts_with(key))
+                .and_then(|l| l.split_whitespace().nth(1)?.parse::<f64>().ok())
+        })
+        .map(|kb| kb / 1024.0)
+        .unwrap_or(f64::NAN)
+}
+
+/// Reset VmHWM to the current RSS (Linux ≥ 4.0); returns the RSS before the phase.
+fn reset_peak() -> f64 {
+    let _ = std::fs::write("/proc/self/clear_refs", "5");
+    proc_status_mb("VmRSS:")
+}
+
+fn median(xs: &[f64]) -> f64 {
+    let mut v = xs.to_vec();
+    v.sort_by(|a, b| a.partial_cmp(b).unwrap());
+    v[v.len() / 2]
+}
+
+fn loadavg() -> String {
+    std::fs::read_to_string("/proc/loadavg")
+        .map(|s| s.split_whitespace().take(3).collect::<Vec<_>>().join(" "))
+        .unwrap_or_default()
+}
+
+fn randn(rng: &mut StdRng, shape: &[usize]) -> Tensor {
+    let n: usize = shape.iter().product();
+    let v: Vec<f32> = (0..n).map(|_| normal(rng)).collect();
+    Tensor::from_vec(v, shape.to_vec(), &Device::Cpu).expect("tensor")
+}
+
+fn ms(xs: &[f64]) -> Vec<f64> {
+    xs.iter().map(|t| (t * 1e4).round() / 10.0).collect()
+}
+
+/// Peak RSS of one phase: (peak MB, growth over the RSS before it in MB).
+#[derive(Clone, Copy)]
+struct Peak {
+    peak: f64,
+    delta: f64,
+}
+
+impl Peak {
+    fn of(f: impl FnOnce()) -> Self {
+        let before = reset_peak();
+        f();
+        let peak = proc_status_mb("VmHWM:");
+        Peak {
+            peak,
+            delta: peak - before,
+        }
+    }
+}
+
+/// Our numbers for one config.
+struct Ours {
+    step_ms: f64,
+    robust_ms: f64,
+    sample_ms: f64,
+    step_peak: Peak,
+    sample_peak: Peak,
+}
+
+fn bench_config(root: &Path, g: &Geometry, runs: usize, threads: usize) -> Ours {
+    let cfg_path = root.join(g.config);
+    let cfg = FastWamConfig::from_yaml_file(&cfg_path).expect("config");
+    let dev = Device::Cpu;
+    let model = FastWam::random(&cfg, 0, &dev, DType::F32).expect("model");
+    let n_params: usize = model
+        .trainable_vars()
+        .iter()
+        .map(|(_, v)| v.elem_count())
+        .sum();
+    let (b, f, h, w) = (g.batch, g.latent_frames, g.latent_h, g.latent_w);
+    let t = cfg.action_horizon;
+    let a = cfg.action_dit_config.action_dim;
+    let p = cfg.proprio_dim;
+    let dt = cfg.video_dit_config.text_dim;
+    let pix = 4 * (f - 1) + 1;
+    let mut rng = StdRng::seed_from_u64(1);
+    let batch = FastWamBatch {
+        clean_latents: randn(&mut rng, &[b, 48, f, h, w]),
+        action: randn(&mut rng, &[b, t, a]),
+        context: randn(&mut rng, &[b, g.text_len, dt]),
+        context_mask: Tensor::ones((b, g.text_len), DType::U8, &dev).unwrap(),
+        proprio: randn(&mut rng, &[b, t, p]),
+        image_is_pad: Some(Tensor::zeros((b, pix), DType::U8, &dev).unwrap()),
+        action_is_pad: Some(Tensor::zeros((b, t), DType::U8, &dev).unwrap()),
+    };
+    let obs = FastWamObservation {
+        first_frame_latents: batch
+            .clean_latents
+            .narrow(0, 0, 1)
+            .unwrap()
+            .narrow(2, 0, 1)
+            .unwrap(),
+        context: batch.context.narrow(0, 0, 1).unwrap(),
+        context_mask: batch.context_mask.narrow(0, 0, 1).unwrap(),
+        proprio: batch
+            .proprio
+            .narrow(0, 0, 1)
+            .unwrap()
+            .get_on_dim(1, 0)
+            .unwrap(),
+    };
+    let noise = randn(&mut rng, &[1, t, a]);
+
+    let rcfg = RobustConfig {
+        t_f: T_F,
+        cameras: (0..CAMERAS).map(|c| format!("camera{c}")).collect(),
+        frame_stride: (t / T_F).max(1),
+        d_z: D_Z,
+        lambda_align: 0.1,
+        ablation: Ablation::None,
+        query_init_std: 0.02,
+    };
+    let base_cfg = RobustConfig {
+        ablation: Ablation::Baseline,
+        ..rcfg.clone()
+    };
+    let k = rcfg.num_queries();
+    let params = RobustParams::init(&rcfg, model.action_width(), 0, &dev).expect("params");
+    let targets = randn(&mut rng, &[b, k, D_Z]);
+
+    let vd = &cfg.video_dit_config;
+    let ad = &cfg.action_dit_config;
+    println!(
+        "\n== {} ({}): Dv {} / Da {}, {} heads × {}, ffn {}/{}, text {}, freq {}, {} layers, \
+         {:.2} M params; B={b}, latents [{b},48,{f},{h},{w}] (Sv={}), T={t}, text {}+1, {threads} threads",
+        g.name,
+        g.config,
+        vd.hidden_dim,
+        ad.hidden_dim,
+        vd.num_heads,
+        vd.attn_head_dim,
+        vd.ffn_dim,
+        ad.ffn_dim,
+        vd.text_dim,
+        vd.freq_dim,
+        vd.num_layers,
+        n_params as f64 / 1e6,
+        f * (h / 2) * (w / 2),
+        g.text_len,
+    );
+    println!(
+        "   Robust-WAM: K = {k} (T_f {T_F} × C {CAMERAS}), Δ = {}, H = {t}, d_z = {D_Z}, positions {:?}",
+        rcfg.frame_stride,
+        rcfg.query_positions(t)
+            .iter()
+            .map(|p| p.unwrap_or(0.0) as usize)
+            .collect::<Vec<_>>()
+    );
+
+    let mut step_idx = 0u64;
+    let mut step = |robust_on: bool| -> f64 {
+        step_idx += 1;
+        let t0 = Instant::now();
+        let draws = model
+            .draw(&batch, &mut StdRng::seed_from_u64(step_idx))
+            .expect("draw");
+        let s = if robust_on {
+            robust::training_step(&model, &rcfg, Some(&params), &batch, &draws, Some(&targets))
+        } else {
+            robust::training_step(&model, &base_cfg, None, &batch, &draws, None)
+        }
+        .expect("training step");
+        let el = t0.elapsed().as_secs_f64();
+        let l = robust::scalar_f64(&s.loss_total).unwrap();
+        assert!(l.is_finite(), "loss {l}");
+        el
+    };
+
+    // warm-ups double as the memory phases
+    let step_peak = Peak::of(|| {
+        step(false);
+    });
+    let robust_peak = Peak::of(|| {
+        step(true);
+    });
+    let (mut tb, mut tr) = (vec![], vec![]);
+    for i in 0..runs {
+        // alternate the order so slow drifts of the machine's load hit both
+        if i % 2 == 0 {
+            tb.push(step(false));
+            tr.push(step(true));
+        } else {
+            tr.push(step(true));
+            tb.push(step(false));
+        }
+    }
+    let sample = || -> f64 {
+        let t0 = Instant::now();
+        let act = model
+            .sample_actions(&obs, &noise, SAMPLER_STEPS, None)
+            .expect("sample");
+        let el = t0.elapsed().as_secs_f64();
+        assert_eq!(act.dims(), &[1, t, a]);
+        el
+    };
+    let sample_peak = Peak::of(|| {
+        sample();
+    });
+    let ts: Vec<f64> = (0..runs.max(3)).map(|_| sample()).collect();
+
+    let ours = Ours {
+        step_ms: 1e3 * median(&tb),
+        robust_ms: 1e3 * median(&tr),
+        sample_ms: 1e3 * median(&ts),
+        step_peak,
+        sample_peak,
+    };
+    println!(
+        "ours   : training step (draw + fwd + bwd, no queries) {:?} ms -> median {:.1} ms; peak RSS {:.0} MB (+{:.0} MB in the step)",
+        ms(&tb),
+        ours.step_ms,
+        step_peak.peak,
+        step_peak.delta
+    );
+    println!(
+        "ours   : Robust-WAM step (K={k}, L_align)             {:?} ms -> median {:.1} ms; peak RSS {:.0} MB (+{:.0} MB in the step)",
+        ms(&tr),
+        ours.robust_ms,
+        robust_peak.peak,
+        robust_peak.delta
+    );
+    println!(
+        "ours   : {SAMPLER_STEPS}-step sampler (B=1)                       {:?} ms -> median {:.1} ms; peak RSS {:.0} MB (+{:.0} MB)",
+        ms(&ts),
+        ours.sample_ms,
+        sample_peak.peak,
+        sample_peak.delta
+    );
+    // paired per-run ratios are steadier than the ratio of medians under a shared machine
+    let paired: Vec<f64> = tb.iter().zip(&tr).map(|(b, r)| r / b - 1.0).collect();
+    println!(
+        "robust : overhead K={k}, H={t}: step {:+.1} % (ratio of medians), {:+.1} % (median of paired runs); \
+         peak RSS {:+.1} % ({:+.0} MB); target ≤ 3 % at K = 16, H = 32",
+        100.0 * (ours.robust_ms / ours.step_ms - 1.0),
+        100.0 * median(&paired),
+        100.0 * (robust_peak.peak / step_peak.peak - 1.0),
+        robust_peak.peak - step_peak.peak
+    );
+    drop(model);
+
+    if let Some(tc) = torch_reference(root, g, &cfg, runs, threads) {
+        println!(
+            "torch  : (torch {}, {} threads, eager, no checkpointing) training step {:?} ms -> median {:.1} ms; peak RSS {:.0} MB (+{:.0} MB); \
+             {SAMPLER_STEPS}-step sampler median {:.1} ms; peak RSS {:.0} MB (+{:.0} MB)",
+            tc["torch"].as_str().unwrap_or("?"),
+            tc["threads"],
+            tc["step_ms"],
+            tc["median_step_ms"].as_f64().unwrap_or(f64::NAN),
+            tc["step_peak_rss_mb"].as_f64().unwrap_or(f64::NAN),
+            tc["step_rss_growth_mb"].as_f64().unwrap_or(f64::NAN),
+            tc["median_sample_ms"].as_f64().unwrap_or(f64::NAN),
+            tc["sample_peak_rss_mb"].as_f64().unwrap_or(f64::NAN),
+            tc["sample_rss_growth_mb"].as_f64().unwrap_or(f64::NAN),
+        );
+        let r = |ours: f64, key: &str| ours / tc[key].as_f64().unwrap_or(f64::NAN);
+        println!(
+            "ratio  : ours/torch: step time {:.2}x (target ≤ 1.0x), sampler latency {:.2}x, \
+             step peak RSS {:.2}x (growth {:.2}x), sampler peak RSS {:.2}x",
+            r(ours.step_ms, "median_step_ms"),
+            r(ours.sample_ms, "median_sample_ms"),
+            r(ours.step_peak.peak, "step_peak_rss_mb"),
+            r(ours.step_peak.delta, "step_rss_growth_mb"),
+            r(ours.sample_peak.peak, "sample_peak_rss_mb"),
+        );
+    }
+    ours
+}
+
+/// Run scripts/bench_fastwam_torch.py when FASTWAM_BENCH_PYTHON and FASTWAM_REF are set.
+fn torch_reference(
+    root: &Path,
+    g: &Geometry,
+    cfg: &FastWamConfig,
+    runs: usize,
+    threads: usize,
+) -> Option<serde_json::Value> {
+    let (py, reference) = match (
+        std::env::var("FASTWAM_BENCH_PYTHON"),
+        std::env::var("FASTWAM_REF"),
+    ) {
+        (Ok(p), Ok(r)) => (p, r),
+        _ => {
+            println!(
+                "torch  : skipped. To compare with the PyTorch reference set FASTWAM_BENCH_PYTHON=<python with \
+                 torch einops pillow rich tqdm transformers imageio> and FASTWAM_REF=<checkout of \
+                 github.com/yuantianyuan01/FastWAM> (docs/fastwam.md, Benchmark)"
+            );
+            return None;
+        }
+    };
+    let spec = serde_json::json!({
+        "model": cfg,
+        "batch": g.batch,
+        "latent_frames": g.latent_frames,
+        "latent_h": g.latent_h,
+        "latent_w": g.latent_w,
+        "text_len": g.text_len,
+        "sampler_steps": SAMPLER_STEPS,
+    });
+    let spec_path = std::env::temp_dir().join(format!(
+        "fastwam_bench_{}_{}.json",
+        g.name,
+        std::process::id()
+    ));
+    std::fs::write(&spec_path, spec.to_string()).expect("write bench spec");
+    let script = root.join("scripts/bench_fastwam_torch.py");
+    let out = Command::new(&py)
+        .arg(&script)
+        .args(["--spec", spec_path.to_str().unwrap()])
+        .args(["--ref", &reference])
+        .args(["--runs", &runs.to_string()])
+        .args(["--threads", &threads.to_string()])
+        .output();
+    let _ = std::fs::remove_file(&spec_path);
+    let o = match out {
+        Ok(o) => o,
+        Err(e) => {
+            println!("torch  : could not run {py}: {e}");
+            return None;
+        }
+    };
+    let stdout = String::from_utf8_lossy(&o.stdout);
+    let v: serde_json::Value =
+        match serde_json::from_str(stdout.trim().lines().last().unwrap_or("")) {
+            Ok(v) => v,
+            Err(_) => {
+                println!(
+                    "torch  : no result from {} (exit {:?}); stderr tail:\n{}",
+                    script.display(),
+                    o.status.code(),
+                    String::from_utf8_lossy(&o.stderr)
+                        .lines()
+                        .rev()
+                        .take(15)
+                        .collect::<Vec<_>>()
+                        .into_iter()
+                        .rev()
+                        .collect::<Vec<_>>()
+                        .join("\n")
+                );
+                return None;
+            }
+        };
+    if let Some(err) = v.get("error") {
+        println!("torch  : not run ({err})");
+        return None;
+    }
+    Some(v)
+}
+
+fn main() {
+    let root = Path::new(env!("CARGO_MANIFEST_DIR"));
+    let threads = candle_core::utils::get_num_threads();
+    let which = std::env::var("FASTWAM_BENCH_CONFIGS").unwrap_or_else(|_| "tiny,cpu".into());
+    let runs_env: Option<usize> = std::env::var("FASTWAM_BENCH_RUNS")
+        .ok()
+        .and_then(|s| s.parse().ok());
+    println!(
+        "FastWAM bench: random weights, f32 CPU, {threads} threads (RAYON_NUM_THREADS), load avg before: {}",
+        loadavg()
+    );
+    for g in GEOMETRIES
+        .iter()
+        .filter(|g| which.split(',').any(|w| w == g.name))
+    {
+        bench_config(root, g, runs_env.unwrap_or(g.default_runs), threads);
+    }
+    println!("\nload avg after: {}", loadavg());
+}
