@@ -328,7 +328,7 @@ fn bench_config(root: &Path, g: &Geometry, runs: usize, threads: usize) -> Ours 
 
     if let Some(tc) = torch_reference(root, g, &cfg, runs, threads) {
         println!(
-            "torch  : (torch {}, {} threads, eager, no checkpointing) training step {:?} ms -> median {:.1} ms; peak RSS {:.0} MB (+{:.0} MB); \
+            "torch  : (torch {}, {} threads, eager, no checkpointing) training step {} ms -> median {:.1} ms; peak RSS {:.0} MB (+{:.0} MB); \
              {SAMPLER_STEPS}-step sampler median {:.1} ms; peak RSS {:.0} MB (+{:.0} MB)",
             tc["torch"].as_str().unwrap_or("?"),
             tc["threads"],

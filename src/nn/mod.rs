@@ -9,9 +9,11 @@
 //! - [`rope`]: rotary position factors from explicit positions, interleaved-pair application.
 //! - [`attention`]: scaled dot-product attention with the mask passed as a value.
 //! - [`embed`]: the sinusoidal timestep embedding.
+//! - [`gelu`]: the tanh-approximation GELU with a fused backward (CPU f32).
 
 pub mod attention;
 pub mod embed;
+pub mod gelu;
 pub mod linear;
 pub mod norm;
 pub mod rope;
@@ -20,6 +22,7 @@ pub use attention::{
     mask_to_additive, merge_heads, multi_head_attention, scaled_dot_product_attention, split_heads,
 };
 pub use embed::sinusoidal_embedding;
+pub use gelu::gelu_tanh;
 pub use linear::Linear;
 pub use norm::{layer_norm, rms_norm};
 pub use rope::RopeFactors;

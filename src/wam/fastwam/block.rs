@@ -8,7 +8,7 @@
 use candle_core::{Result, Tensor};
 use candle_nn::VarBuilder;
 
-use crate::nn::{layer_norm, multi_head_attention, rms_norm, Linear, RopeFactors};
+use crate::nn::{gelu_tanh, layer_norm, multi_head_attention, rms_norm, Linear, RopeFactors};
 
 /// adaLN parameters for consecutive token groups: group `g` covers `len_g` tokens and carries
 /// `[B, n, D]` rows (n = 6 for blocks, 2 for the video head). The video stream has two groups
@@ -232,7 +232,7 @@ impl DitBlock {
         let xs = (xs + c.o.forward(&o)?)?;
         // FFN
         let h = m.modulate(&layer_norm(&xs, None, None, self.eps)?, 3, 4)?;
-        let h = self.ffn2.forward(&self.ffn0.forward(&h)?.gelu()?)?;
+        let h = self.ffn2.forward(&gelu_tanh(&self.ffn0.forward(&h)?)?)?;
         xs + m.gate(&h, 5)?
     }
 }

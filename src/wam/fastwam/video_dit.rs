@@ -7,7 +7,9 @@ use candle_nn::VarBuilder;
 
 use super::block::{DitBlock, GroupedMod};
 use super::config::{rope_3d_split, VideoDitConfig};
-use crate::nn::{layer_norm, rope::inv_freqs, sinusoidal_embedding, Linear, RopeFactors};
+use crate::nn::{
+    gelu_tanh, layer_norm, rope::inv_freqs, sinusoidal_embedding, Linear, RopeFactors,
+};
 
 /// A token stream entering the MoT layers.
 #[derive(Debug, Clone)]
@@ -52,7 +54,7 @@ impl Mlp2 {
     /// `[.., i]` → `[.., d]`.
     pub(crate) fn forward(&self, xs: &Tensor) -> Result<Tensor> {
         let h = self.l0.forward(xs)?;
-        let h = if self.gelu { h.gelu()? } else { h.silu()? };
+        let h = if self.gelu { gelu_tanh(&h)? } else { h.silu()? };
         self.l2.forward(&h)
     }
 }
