@@ -8,8 +8,8 @@
 //!   4 layers) with the LIBERO clip geometry: B=1, latents [1,48,3,14,28] (Sv=294), T=32
 //!   actions, 128 text tokens + 1 proprio token.
 //!
-//! For each config it times (median of `FASTWAM_BENCH_RUNS` runs after one warm-up, default
-//! 10 for tiny and 5 for cpu):
+//! For each config it times, in wall and CPU time (median of `FASTWAM_BENCH_RUNS` runs after one warm-up, default
+//! 10 for tiny and 7 for cpu):
 //! - the training step as the trainer runs it: `model.draw` + `robust::training_step`
 //!   (forward + backward of the full L_WAM; the baseline ablation = no queries), and the same
 //!   with Robust-WAM queries: K = 16 (T_f = 8 future frames × C = 2 cameras, Δ = H / 8), linear
@@ -67,7 +67,7 @@ const GEOMETRIES: [Geometry; 2] = [
         latent_h: 14,
         latent_w: 28,
         text_len: 128,
-        default_runs: 5,
+        default_runs: 7,
     },
 ];
 
@@ -93,6 +93,25 @@ fn proc_status_mb(key: &str) -> f64 {
 fn reset_peak() -> f64 {
     let _ = std::fs::write("/proc/self/clear_refs", "5");
     proc_status_mb("VmRSS:")
+}
+
+/// CPU time of the whole process in seconds (every thread's `schedstat` run time, ns
+/// resolution): the work done, less sensitive than wall time to other processes on a shared
+/// machine.
+fn cpu_time_s() -> f64 {
+    let mut ns = 0u64;
+    if let Ok(dir) = std::fs::read_dir("/proc/self/task") {
+        for e in dir.flatten() {
+            if let Ok(s) = std::fs::read_to_string(e.path().join("schedstat")) {
+                ns += s
+                    .split_whitespace()
+                    .next()
+                    .and_then(|v| v.parse::<u64>().ok())
+                    .unwrap_or(0);
+            }
+        }
+    }
+    ns as f64 * 1e-9
 }
 
 fn median(xs: &[f64]) -> f64 {
@@ -139,8 +158,9 @@ impl Peak {
 /// Our numbers for one config.
 struct Ours {
     step_ms: f64,
-    robust_ms: f64,
+    step_cpu_ms: f64,
     sample_ms: f64,
+    sample_cpu_ms: f64,
     step_peak: Peak,
     sample_peak: Peak,
 }
@@ -236,9 +256,9 @@ fn bench_config(root: &Path, g: &Geometry, runs: usize, threads: usize) -> Ours 
     );
 
     let mut step_idx = 0u64;
-    let mut step = |robust_on: bool| -> f64 {
+    let mut step = |robust_on: bool| -> (f64, f64) {
         step_idx += 1;
-        let t0 = Instant::now();
+        let (t0, c0) = (Instant::now(), cpu_time_s());
         let draws = model
             .draw(&batch, &mut StdRng::seed_from_u64(step_idx))
             .expect("draw");
@@ -248,7 +268,7 @@ fn bench_config(root: &Path, g: &Geometry, runs: usize, threads: usize) -> Ours 
             robust::training_step(&model, &base_cfg, None, &batch, &draws, None)
         }
         .expect("training step");
-        let el = t0.elapsed().as_secs_f64();
+        let el = (t0.elapsed().as_secs_f64(), cpu_time_s() - c0);
         let l = robust::scalar_f64(&s.loss_total).unwrap();
         assert!(l.is_finite(), "loss {l}");
         el
@@ -272,83 +292,104 @@ fn bench_config(root: &Path, g: &Geometry, runs: usize, threads: usize) -> Ours 
             tb.push(step(false));
         }
     }
-    let sample = || -> f64 {
-        let t0 = Instant::now();
+    let (tb, cb): (Vec<f64>, Vec<f64>) = tb.into_iter().unzip();
+    let (tr, cr): (Vec<f64>, Vec<f64>) = tr.into_iter().unzip();
+    let sample = || -> (f64, f64) {
+        let (t0, c0) = (Instant::now(), cpu_time_s());
         let act = model
             .sample_actions(&obs, &noise, SAMPLER_STEPS, None)
             .expect("sample");
-        let el = t0.elapsed().as_secs_f64();
+        let el = (t0.elapsed().as_secs_f64(), cpu_time_s() - c0);
         assert_eq!(act.dims(), &[1, t, a]);
         el
     };
     let sample_peak = Peak::of(|| {
         sample();
     });
-    let ts: Vec<f64> = (0..runs.max(3)).map(|_| sample()).collect();
+    let (ts, cs): (Vec<f64>, Vec<f64>) = (0..runs.max(3)).map(|_| sample()).unzip();
 
     let ours = Ours {
         step_ms: 1e3 * median(&tb),
-        robust_ms: 1e3 * median(&tr),
+        step_cpu_ms: 1e3 * median(&cb),
         sample_ms: 1e3 * median(&ts),
+        sample_cpu_ms: 1e3 * median(&cs),
         step_peak,
         sample_peak,
     };
     println!(
-        "ours   : training step (draw + fwd + bwd, no queries) {:?} ms -> median {:.1} ms; peak RSS {:.0} MB (+{:.0} MB in the step)",
+        "ours   : training step (draw + fwd + bwd, no queries) wall {:?} ms -> median {:.1} ms (CPU time median {:.1} ms); \
+         peak RSS {:.0} MB (+{:.0} MB over the RSS before the step)",
         ms(&tb),
         ours.step_ms,
+        ours.step_cpu_ms,
         step_peak.peak,
         step_peak.delta
     );
     println!(
-        "ours   : Robust-WAM step (K={k}, L_align)             {:?} ms -> median {:.1} ms; peak RSS {:.0} MB (+{:.0} MB in the step)",
+        "ours   : Robust-WAM step (K={k}, L_align)             wall {:?} ms -> median {:.1} ms (CPU time median {:.1} ms); peak RSS {:.0} MB",
         ms(&tr),
-        ours.robust_ms,
+        1e3 * median(&tr),
+        1e3 * median(&cr),
         robust_peak.peak,
-        robust_peak.delta
     );
     println!(
-        "ours   : {SAMPLER_STEPS}-step sampler (B=1)                       {:?} ms -> median {:.1} ms; peak RSS {:.0} MB (+{:.0} MB)",
+        "ours   : {SAMPLER_STEPS}-step sampler (B=1)                       wall {:?} ms -> median {:.1} ms (CPU time median {:.1} ms); peak RSS {:.0} MB",
         ms(&ts),
         ours.sample_ms,
+        ours.sample_cpu_ms,
         sample_peak.peak,
-        sample_peak.delta
     );
     // paired per-run ratios are steadier than the ratio of medians under a shared machine
-    let paired: Vec<f64> = tb.iter().zip(&tr).map(|(b, r)| r / b - 1.0).collect();
+    let paired = |b: &[f64], r: &[f64]| {
+        median(
+            &b.iter()
+                .zip(r)
+                .map(|(b, r)| r / b - 1.0)
+                .collect::<Vec<_>>(),
+        )
+    };
     println!(
-        "robust : overhead K={k}, H={t}: step {:+.1} % (ratio of medians), {:+.1} % (median of paired runs); \
-         peak RSS {:+.1} % ({:+.0} MB); target ≤ 3 % at K = 16, H = 32",
-        100.0 * (ours.robust_ms / ours.step_ms - 1.0),
-        100.0 * median(&paired),
+        "robust : overhead K={k}, H={t}: step wall {:+.1} % (ratio of medians), {:+.1} % (median of paired runs); \
+         CPU time {:+.1} % (ratio of medians), {:+.1} % (paired); peak RSS {:+.1} % ({:+.0} MB); target ≤ 3 % at K = 16, H = 32",
+        100.0 * (median(&tr) / median(&tb) - 1.0),
+        100.0 * paired(&tb, &tr),
+        100.0 * (median(&cr) / median(&cb) - 1.0),
+        100.0 * paired(&cb, &cr),
         100.0 * (robust_peak.peak / step_peak.peak - 1.0),
         robust_peak.peak - step_peak.peak
     );
     drop(model);
 
     if let Some(tc) = torch_reference(root, g, &cfg, runs, threads) {
+        let f = |key: &str| tc[key].as_f64().unwrap_or(f64::NAN);
         println!(
-            "torch  : (torch {}, {} threads, eager, no checkpointing) training step {} ms -> median {:.1} ms; peak RSS {:.0} MB (+{:.0} MB); \
-             {SAMPLER_STEPS}-step sampler median {:.1} ms; peak RSS {:.0} MB (+{:.0} MB)",
+            "torch  : (torch {}, {} threads, eager, no checkpointing) training step wall {} ms -> median {:.1} ms (CPU time median {:.1} ms); \
+             peak RSS {:.0} MB (+{:.0} MB over the RSS before the step)",
             tc["torch"].as_str().unwrap_or("?"),
             tc["threads"],
             tc["step_ms"],
-            tc["median_step_ms"].as_f64().unwrap_or(f64::NAN),
-            tc["step_peak_rss_mb"].as_f64().unwrap_or(f64::NAN),
-            tc["step_rss_growth_mb"].as_f64().unwrap_or(f64::NAN),
-            tc["median_sample_ms"].as_f64().unwrap_or(f64::NAN),
-            tc["sample_peak_rss_mb"].as_f64().unwrap_or(f64::NAN),
-            tc["sample_rss_growth_mb"].as_f64().unwrap_or(f64::NAN),
+            f("median_step_ms"),
+            f("median_step_cpu_ms"),
+            f("step_peak_rss_mb"),
+            f("step_rss_growth_mb"),
         );
-        let r = |ours: f64, key: &str| ours / tc[key].as_f64().unwrap_or(f64::NAN);
         println!(
-            "ratio  : ours/torch: step time {:.2}x (target ≤ 1.0x), sampler latency {:.2}x, \
-             step peak RSS {:.2}x (growth {:.2}x), sampler peak RSS {:.2}x",
-            r(ours.step_ms, "median_step_ms"),
-            r(ours.sample_ms, "median_sample_ms"),
-            r(ours.step_peak.peak, "step_peak_rss_mb"),
-            r(ours.step_peak.delta, "step_rss_growth_mb"),
-            r(ours.sample_peak.peak, "sample_peak_rss_mb"),
+            "torch  : {SAMPLER_STEPS}-step sampler (B=1) wall {} ms -> median {:.1} ms (CPU time median {:.1} ms); peak RSS {:.0} MB",
+            tc["sample_ms"],
+            f("median_sample_ms"),
+            f("median_sample_cpu_ms"),
+            f("sample_peak_rss_mb"),
+        );
+        println!(
+            "ratio  : ours/torch: step time {:.2}x wall, {:.2}x CPU time (target ≤ 1.0x); sampler latency {:.2}x wall, {:.2}x CPU time; \
+             step peak RSS {:.2}x (activation growth {:.2}x); sampler peak RSS {:.2}x",
+            ours.step_ms / f("median_step_ms"),
+            ours.step_cpu_ms / f("median_step_cpu_ms"),
+            ours.sample_ms / f("median_sample_ms"),
+            ours.sample_cpu_ms / f("median_sample_cpu_ms"),
+            ours.step_peak.peak / f("step_peak_rss_mb"),
+            ours.step_peak.delta / f("step_rss_growth_mb"),
+            ours.sample_peak.peak / f("sample_peak_rss_mb"),
         );
     }
     ours

@@ -17,7 +17,7 @@ Times (1 warm-up, then --runs):
 - training step: `model.training_loss(sample)` (its own randn/rand draws, the noising, the MoT
   forward, both losses with the pad masks) + `loss_total.backward()`, grads set to None before;
 - sampler: `model.infer_action(..., num_inference_steps=10)` (B=1, video KV cache).
-Peak RSS per phase: VmHWM after resetting it through /proc/self/clear_refs.
+Wall and CPU time (time.process_time, all threads) per run. Peak RSS per phase: VmHWM after resetting it through /proc/self/clear_refs.
 
 Prints ONE JSON line (or {"error": ...} with exit code 2 when the imports fail).
 
@@ -158,21 +158,21 @@ def main():
 
     def step():
         model.zero_grad(set_to_none=True)
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         loss, _ = model.training_loss(sample)
         loss.backward()
-        el = time.perf_counter() - t0
+        el = (time.perf_counter() - t0, time.process_time() - c0)
         assert math.isfinite(loss.item())
         return el
 
     rss0 = reset_peak()
     step()  # warm-up = memory phase
     step_peak = status_mb("VmHWM:")
-    step_times = [step() for _ in range(a.runs)]
+    step_times, step_cpu = zip(*[step() for _ in range(a.runs)])
     model.zero_grad(set_to_none=True)
 
     def infer():
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         out = model.infer_action(
             prompt=None,
             input_image=torch.zeros(1, 3, 16 * h, 16 * w),
@@ -183,14 +183,14 @@ def main():
             num_inference_steps=spec["sampler_steps"],
             seed=0,
         )
-        el = time.perf_counter() - t0
+        el = (time.perf_counter() - t0, time.process_time() - c0)
         assert tuple(out["action"].shape) == (t, adim)
         return el
 
     rss1 = reset_peak()
     infer()
     sample_peak = status_mb("VmHWM:")
-    sample_times = [infer() for _ in range(max(a.runs, 3))]
+    sample_times, sample_cpu = zip(*[infer() for _ in range(max(a.runs, 3))])
 
     def med(xs):
         return sorted(xs)[len(xs) // 2]
@@ -201,10 +201,12 @@ def main():
         "params": n_params,
         "step_ms": [round(1000 * x, 1) for x in step_times],
         "median_step_ms": round(1000 * med(step_times), 2),
+        "median_step_cpu_ms": round(1000 * med(step_cpu), 2),
         "step_peak_rss_mb": round(step_peak, 1),
         "step_rss_growth_mb": round(step_peak - rss0, 1),
         "sample_ms": [round(1000 * x, 1) for x in sample_times],
         "median_sample_ms": round(1000 * med(sample_times), 2),
+        "median_sample_cpu_ms": round(1000 * med(sample_cpu), 2),
         "sample_peak_rss_mb": round(sample_peak, 1),
         "sample_rss_growth_mb": round(sample_peak - rss1, 1),
     }))
