@@ -18,7 +18,7 @@ use candle_core::{CpuStorage, CustomOp1, CustomOp2, DType, Layout, Result, Shape
 use rayon::prelude::*;
 
 /// √(2/π) as candle's `Gelu` op uses it.
-const SQRT_TWO_OVER_PI_F32: f32 = 0.797_884_560_802_865_4;
+const SQRT_TWO_OVER_PI_F32: f32 = 0.797_884_6;
 /// Elements per rayon task.
 const CHUNK: usize = 16 * 1024;
 
