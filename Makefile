@@ -24,12 +24,10 @@ fmt:
 build:
 	$(CARGO) build --release
 
-## The main job on the embedded default: the committed MetaWorld dataset and the shipped tiny teacher.
+## The whole pipeline on the embedded default (committed MetaWorld dataset, tiny DINOv3 teacher,
+## tiny FastWAM): extract-targets → finetune → export → predict, artifacts under runs/demo/.
 demo: build
-	./target/release/robust-wam extract-targets \
-		--dataset tests/fixtures/datasets/mw-v30-video \
-		--teacher tests/fixtures/dinov3/tiny_a \
-		--out runs/demo-targets
+	./scripts/demo.sh
 
 ## Benchmarks (release build): teacher, umT5 and FastWAM speed and memory vs PyTorch when present.
 bench:
