@@ -11,6 +11,7 @@
 //! - [`text`]: FastWAM's umT5 text encoder, its tokenizer wrapper and text-embedding caches.
 //! - [`robust`]: the Robust-WAM method (queries, τ map, alignment head and loss, ablations).
 //! - [`train`]: the trainer, optimiser with savable state, schedule, run directory, metrics.
+//! - [`torch_pt`]: `torch.save` (`.pt` zip + pickle) archives, read and written without PyTorch.
 //! - [`commands`]: one module per `robust-wam` subcommand.
 //! - [`util`]: small shared helpers (atomic writes, hashing, progress).
 
@@ -22,6 +23,7 @@ pub mod robust;
 pub mod targets;
 pub mod teacher;
 pub mod text;
+pub mod torch_pt;
 pub mod train;
 pub mod util;
 pub mod wam;

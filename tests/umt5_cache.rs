@@ -6,11 +6,11 @@ use std::path::{Path, PathBuf};
 
 use candle_core::pickle::{Object, Stack};
 use candle_core::{DType, Device, IndexOp, Tensor};
-use robust_wam::text::torch_zip::{read_pt, PtDType};
 use robust_wam::text::{
     cache_file_name, read_cache_pt, read_cache_safetensors, safetensors_name, write_cache_pt,
     write_cache_safetensors, TextEmbedding, FASTWAM_ENC_ID,
 };
+use robust_wam::torch_pt::{read_pt, PtDType};
 
 type Result<T> = std::result::Result<T, Box<dyn std::error::Error>>;
 

@@ -418,7 +418,7 @@ fn naive_forward(
 /// torch.save writer) and load it through the same strict path.
 #[test]
 fn wan_pth_state_dict_loads_and_agrees() -> Result<()> {
-    use robust_wam::text::torch_zip::{torch_save_bytes, PtDType, PtTensor};
+    use robust_wam::torch_pt::{torch_save_bytes, PtDType, PtTensor};
     let t = fixture_tensors()?;
     let mut names: Vec<&String> = t.keys().collect();
     names.sort();

@@ -1,7 +1,7 @@
 //! FastWAM's text-embedding cache (`scripts/precompute_text_embeds.py`): one file per prompt,
 //! `sha256(prompt).t5_len{L}.{enc_id}.pt`, holding `{"context": bf16 [L, D], "mask": bool [L]}`
 //! with the **raw** encoder output (padded rows not zeroed). We read and write that `.pt`
-//! (byte layout of PyTorch's own writer, see [`super::torch_zip`]) and a safetensors twin with
+//! (byte layout of PyTorch's own writer, see [`crate::torch_pt`]) and a safetensors twin with
 //! the same base name.
 
 use std::path::{Path, PathBuf};
@@ -9,8 +9,10 @@ use std::path::{Path, PathBuf};
 use candle_core::{DType, Device, Tensor};
 use sha2::{Digest, Sha256};
 
-use super::torch_zip::{read_pt, torch_save_bytes, write_atomic, PtDType, PtTensor};
 use super::TextError;
+use crate::torch_pt::{
+    random_serialization_id, read_pt, torch_save_bytes, write_atomic, PtDType, PtTensor,
+};
 
 /// The encoder id FastWAM's dataset hard-codes in cache names (`Wan-AI/Wan2.2-TI2V-5B`).
 pub const FASTWAM_ENC_ID: &str = "wan22ti2v5b";
@@ -93,61 +95,17 @@ impl TextEmbedding {
 }
 
 fn to_pt(t: &Tensor) -> Result<PtTensor, candle_core::Error> {
-    let t = t.contiguous()?;
-    let (dtype, data) = match t.dtype() {
-        DType::BF16 => (
-            PtDType::BF16,
-            t.flatten_all()?
-                .to_vec1::<half::bf16>()?
-                .iter()
-                .flat_map(|v| v.to_le_bytes())
-                .collect(),
-        ),
-        DType::F16 => (
-            PtDType::F16,
-            t.flatten_all()?
-                .to_vec1::<half::f16>()?
-                .iter()
-                .flat_map(|v| v.to_le_bytes())
-                .collect(),
-        ),
-        DType::F32 => (
-            PtDType::F32,
-            t.flatten_all()?
-                .to_vec1::<f32>()?
-                .iter()
-                .flat_map(|v| v.to_le_bytes())
-                .collect(),
-        ),
+    match t.dtype() {
+        DType::BF16 | DType::F16 | DType::F32 => PtTensor::from_tensor(t),
         other => candle_core::bail!("cannot cache a {other:?} context (use bf16, f16 or f32)"),
-    };
-    Ok(PtTensor {
-        dtype,
-        shape: t.dims().to_vec(),
-        data,
-    })
+    }
 }
 
 fn from_pt(t: &PtTensor, device: &Device) -> Result<Tensor, candle_core::Error> {
-    let dtype = match t.dtype {
-        PtDType::BF16 => DType::BF16,
-        PtDType::F16 => DType::F16,
-        PtDType::F32 => DType::F32,
-        PtDType::F64 => DType::F64,
-        PtDType::I64 => DType::I64,
-        PtDType::U8 | PtDType::Bool => DType::U8,
-        PtDType::I32 => candle_core::bail!("int32 tensors are not supported here"),
-    };
-    Tensor::from_raw_buffer(&t.data, dtype, &t.shape, device)
-}
-
-/// A random-enough 40-digit id for `.data/serialization_id` (PyTorch draws one per save).
-fn serialization_id() -> String {
-    use rand::Rng;
-    let mut rng = rand::thread_rng();
-    (0..40)
-        .map(|_| char::from(b'0' + rng.gen_range(0..10u8)))
-        .collect()
+    if t.dtype == PtDType::I32 {
+        candle_core::bail!("int32 tensors are not supported here");
+    }
+    t.to_tensor(device)
 }
 
 fn tmp_suffix() -> String {
@@ -225,7 +183,7 @@ pub fn write_cache_pt(path: &Path, emb: &TextEmbedding) -> Result<(), TextError>
     let bytes = torch_save_bytes(
         &[("context", &ctx), ("mask", &mask)],
         &prefix,
-        &serialization_id(),
+        &random_serialization_id(),
     )
     .map_err(bad)?;
     write_atomic(path, &format!("{prefix}.{}", tmp_suffix()), &bytes)

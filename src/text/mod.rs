@@ -11,7 +11,7 @@
 //! - [`tokenizer`], [`clean`]: FastWAM's prompt template, text cleaning, truncation, padding.
 //! - [`pipeline`]: a prompt's context on the fly ([`FastWamTextEncoder`]) or from the cache
 //!   ([`load_cached_context`]), as `finetune` / `predict` need it.
-//! - [`cache`], [`torch_zip`]: the reference's cache files (`torch.save` zip) and a safetensors
+//! - [`cache`] (through [`crate::torch_pt`]): the reference's cache files (`torch.save` zip) and a safetensors
 //!   twin.
 
 pub mod cache;
@@ -22,7 +22,6 @@ mod html_entities;
 pub mod pipeline;
 mod streamed;
 pub mod tokenizer;
-pub mod torch_zip;
 pub mod weights;
 
 use std::path::PathBuf;
