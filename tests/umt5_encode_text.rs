@@ -31,10 +31,15 @@ fn prompt_cases() -> Result<Vec<PromptCase>> {
     ))?)?)
 }
 
-/// A v2.1-style dataset whose meta/tasks.jsonl holds the fixture's raw tasks.
+/// A v2.1 dataset (the mw-v21-video fixture's info.json and episodes.jsonl, so that
+/// `LeRobotDataset::open` accepts it) whose meta/tasks.jsonl holds the given raw tasks.
 fn dataset_with_tasks(dir: &Path, tasks: &[String]) -> Result<PathBuf> {
     let ds = dir.join("ds");
     std::fs::create_dir_all(ds.join("meta"))?;
+    let src = root().join("tests/fixtures/datasets/mw-v21-video/meta");
+    for f in ["info.json", "episodes.jsonl"] {
+        std::fs::copy(src.join(f), ds.join("meta").join(f))?;
+    }
     let lines: Vec<String> = tasks
         .iter()
         .enumerate()
@@ -229,10 +234,17 @@ fn cli_reports_errors_and_exits_nonzero() -> Result<()> {
         ])
         .arg("--out")
         .arg(dir.path())
+        .env("HF_HUB_OFFLINE", "1")
+        .env("HF_HUB_CACHE", dir.path().join("empty-hub-cache"))
         .output()?;
     assert!(!out.status.success());
     let err = String::from_utf8_lossy(&out.stderr);
-    assert!(err.contains("repo ids are not resolved yet"), "{err}");
+    assert!(
+        err.contains("Wan-AI/Wan2.1-T2V-1.3B")
+            && err.contains("models_t5_umt5-xxl-enc-bf16.pth")
+            && err.contains("HF_HUB_OFFLINE is set"),
+        "{err}"
+    );
 
     // A tokenizer bigger than the embedding table.
     let weights = dir.path().join("small.safetensors");
@@ -255,5 +267,61 @@ fn cli_reports_errors_and_exits_nonzero() -> Result<()> {
         err.contains("191 tokens") && err.contains("only 100 rows"),
         "{err}"
     );
+    Ok(())
+}
+
+/// `--text-encoder org/name` resolves through the hub like the teacher: here an offline hub
+/// cache (`models--org--name/snapshots/<commit>/`) holding a transformers-layout encoder and its
+/// tokenizer, found without --tokenizer, gives the same files as the local folder.
+#[test]
+fn repo_id_resolves_through_the_hub_cache() -> Result<()> {
+    let dir = tempfile::tempdir()?;
+    let cache = dir.path().join("hub");
+    let commit = "0123456789abcdef0123456789abcdef01234567";
+    let repo = cache.join("models--test-org--tiny-umt5");
+    let snap = repo.join("snapshots").join(commit);
+    std::fs::create_dir_all(snap.join("tokenizer"))?;
+    std::fs::create_dir_all(repo.join("refs"))?;
+    std::fs::write(repo.join("refs/main"), commit)?;
+    std::fs::copy(fixture("model.safetensors"), snap.join("model.safetensors"))?;
+    std::fs::copy(
+        fixture("tokenizer/tokenizer.json"),
+        snap.join("tokenizer/tokenizer.json"),
+    )?;
+    let bin = env!("CARGO_BIN_EXE_robust-wam");
+    let run_cli = |text_encoder: &str, out: &Path| {
+        std::process::Command::new(bin)
+            .args(["encode-text", "--prompt", "pick it", "--progress", "none"])
+            .args(["--dtype", "f32", "--format", "safetensors"])
+            .arg("--text-encoder")
+            .arg(text_encoder)
+            .arg("--out")
+            .arg(out)
+            .env("HF_HUB_OFFLINE", "1")
+            .env("HF_HUB_CACHE", &cache)
+            .output()
+    };
+    let out = run_cli("test-org/tiny-umt5", &dir.path().join("a"))?;
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let local = run_cli(&snap.display().to_string(), &dir.path().join("b"))?;
+    assert!(
+        local.status.success(),
+        "{}",
+        String::from_utf8_lossy(&local.stderr)
+    );
+    let name = robust_wam::text::cache_file_name(
+        &FASTWAM_PROMPT_TEMPLATE.replace("{task}", "pick it"),
+        128,
+        "wan22ti2v5b",
+    )
+    .replace(".pt", ".safetensors");
+    let a = read_cache_safetensors(&dir.path().join("a").join(&name), &Device::Cpu)?;
+    let b = read_cache_safetensors(&dir.path().join("b").join(&name), &Device::Cpu)?;
+    assert_eq!(max_abs(&a.context, &b.context)?, 0.0);
+    assert_eq!(a.mask, b.mask);
     Ok(())
 }

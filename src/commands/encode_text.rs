@@ -7,17 +7,24 @@
 //! output and the mask. Prompts are deduplicated in order, files already present are skipped
 //! (resume) unless `--overwrite`, every file is written atomically.
 
-use std::io::IsTerminal;
 use std::path::{Path, PathBuf};
 use std::time::Instant;
 
 use anyhow::{bail, Context, Result};
 use candle_core::{DType, Device, IndexOp};
 
+use crate::data::LeRobotDataset;
+use crate::hub::resolve_model_files;
+use crate::text::tokenizer::TOKENIZER_PLACES;
+use crate::text::weights::WAN_FILE_NAMES;
 use crate::text::{
     cache_paths, fastwam_prompt, write_cache_pt, write_cache_safetensors, FastWamTextEncoder,
     TextEmbedding, CONTEXT_LEN, FASTWAM_ENC_ID,
 };
+use crate::util::{parse_device, Progress, ProgressMode};
+
+/// How progress is shown (`--progress auto|bar|lines|none`): the crate's [`ProgressMode`].
+pub use crate::util::ProgressMode as ProgressStyle;
 
 /// Encoder compute precision.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum)]
@@ -39,19 +46,6 @@ pub enum CacheFormat {
     Safetensors,
 }
 
-/// How progress is shown.
-#[derive(Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum)]
-pub enum ProgressStyle {
-    /// A bar on a terminal, plain lines otherwise.
-    Auto,
-    /// A bar.
-    Bar,
-    /// One plain line per batch.
-    Lines,
-    /// Nothing but the summary.
-    None,
-}
-
 /// Arguments of `robust-wam encode-text`.
 #[derive(Debug, clap::Args)]
 pub struct EncodeTextArgs {
@@ -64,7 +58,9 @@ pub struct EncodeTextArgs {
     #[arg(long)]
     pub prompt: Vec<String>,
     /// The umT5 encoder: a Wan/FastWAM model folder (models_t5_umt5-xxl-enc-bf16.safetensors or
-    /// .pth), a transformers UMT5EncoderModel folder, or the weights file itself.
+    /// .pth), a transformers UMT5EncoderModel folder, the weights file itself, or a Hugging Face
+    /// repo id `org/name[@revision]` with either layout (HF_HUB_OFFLINE / HF_TOKEN / HF_HOME
+    /// apply, as for the teacher).
     #[arg(long)]
     pub text_encoder: String,
     /// tokenizer.json, or a folder holding it (default: looked for under --text-encoder as
@@ -96,8 +92,8 @@ pub struct EncodeTextArgs {
     #[arg(long)]
     pub overwrite: bool,
     /// Progress display.
-    #[arg(long, value_enum, default_value_t = ProgressStyle::Auto)]
-    pub progress: ProgressStyle,
+    #[arg(long, value_enum, default_value_t = ProgressMode::Auto)]
+    pub progress: ProgressMode,
 }
 
 /// What a run did.
@@ -115,116 +111,110 @@ pub struct EncodeTextSummary {
     pub truncated: Vec<(String, usize)>,
 }
 
-/// The task strings of a LeRobot dataset, by task index.
-///
-/// Kept small and local on purpose: swap for `crate::data::LeRobotDataset::tasks()` once the
-/// dataset reader is on this branch.
+/// The task strings of a LeRobot dataset (v2.1 or v3.0), by task index.
 fn dataset_tasks(root: &Path) -> Result<Vec<String>> {
-    let meta = root.join("meta");
-    let jsonl = meta.join("tasks.jsonl");
-    let parquet = meta.join("tasks.parquet");
-    let mut tasks: Vec<(i64, String)> = Vec::new();
-    if jsonl.is_file() {
-        let text = std::fs::read_to_string(&jsonl)
-            .with_context(|| format!("reading {}", jsonl.display()))?;
-        for (n, line) in text.lines().enumerate() {
-            let line = line.trim();
-            if line.is_empty() {
-                continue;
-            }
-            let v: serde_json::Value = serde_json::from_str(line)
-                .with_context(|| format!("{}:{}: not JSON", jsonl.display(), n + 1))?;
-            let task = v.get("task").and_then(|t| t.as_str()).with_context(|| {
-                format!(
-                    "{}:{}: missing string field \"task\"",
-                    jsonl.display(),
-                    n + 1
-                )
-            })?;
-            let idx = v
-                .get("task_index")
-                .and_then(|t| t.as_i64())
-                .unwrap_or(n as i64);
-            tasks.push((idx, task.to_string()));
-        }
-    } else if parquet.is_file() {
-        use parquet::file::reader::{FileReader, SerializedFileReader};
-        use parquet::record::Field;
-        let file = std::fs::File::open(&parquet)
-            .with_context(|| format!("opening {}", parquet.display()))?;
-        let reader = SerializedFileReader::new(file)
-            .with_context(|| format!("{}: not a parquet file", parquet.display()))?;
-        let rows = reader
-            .get_row_iter(None)
-            .with_context(|| format!("reading rows of {}", parquet.display()))?;
-        for (n, row) in rows.enumerate() {
-            let row = row.with_context(|| format!("{}: row {n}", parquet.display()))?;
-            let mut task = None;
-            let mut idx = n as i64;
-            for (name, field) in row.get_column_iter() {
-                match (name.as_str(), field) {
-                    ("task", Field::Str(s)) => task = Some(s.clone()),
-                    ("task_index", Field::Long(i)) => idx = *i,
-                    ("task_index", Field::Int(i)) => idx = i64::from(*i),
-                    _ => {}
-                }
-            }
-            let task = task.with_context(|| {
-                format!(
-                    "{}: row {n} has no string column \"task\"",
-                    parquet.display()
-                )
-            })?;
-            tasks.push((idx, task));
-        }
-    } else {
+    let ds = LeRobotDataset::open(root)
+        .with_context(|| format!("reading the LeRobot dataset {}", root.display()))?;
+    if ds.tasks().is_empty() {
         bail!(
-            "{}: no meta/tasks.jsonl (LeRobot v2.1) or meta/tasks.parquet (v3.0); is this a \
-             LeRobot dataset root?",
+            "{}: no task strings (meta/tasks.jsonl for LeRobot v2.1, meta/tasks.parquet for \
+             v3.0); encode-text needs the dataset's instructions",
             root.display()
         );
     }
-    tasks.sort_by_key(|t| t.0);
-    Ok(tasks.into_iter().map(|t| t.1).collect())
+    Ok(ds.tasks().to_vec())
 }
 
-/// Where the encoder lives: a local path, or an explanation of why a repo id cannot be used.
-fn resolve_encoder(spec: &str) -> Result<PathBuf> {
-    let p = PathBuf::from(spec);
-    if p.exists() {
-        return Ok(p);
-    }
-    let looks_like_repo = spec.split('/').count() == 2 && !spec.starts_with('.');
-    if looks_like_repo {
-        bail!(
-            "--text-encoder {spec:?}: no such local path, and Hugging Face repo ids are not \
-             resolved yet (the hub module is still being written). Download the encoder \
-             first, e.g. `huggingface-cli download Wan-AI/Wan2.1-T2V-1.3B \
-             models_t5_umt5-xxl-enc-bf16.pth 'google/umt5-xxl/*' --local-dir DIR`, and pass \
-             --text-encoder DIR"
-        );
-    }
-    bail!("--text-encoder {spec:?}: no such file or folder")
-}
-
-fn parse_device(name: &str) -> Result<Device> {
-    let lower = name.trim().to_ascii_lowercase();
-    match lower.as_str() {
-        "cpu" => Ok(Device::Cpu),
-        _ => {
-            let ordinal = match lower.strip_prefix("cuda") {
-                Some("") => 0,
-                Some(rest) => rest
-                    .strip_prefix(':')
-                    .and_then(|n| n.parse().ok())
-                    .with_context(|| format!("--device {name:?}: expected cpu, cuda or cuda:N"))?,
-                None => bail!("--device {name:?}: expected cpu, cuda or cuda:N"),
-            };
-            Device::new_cuda(ordinal).with_context(|| {
-                format!("--device {name}: CUDA needs a build with --features cuda and a GPU")
-            })
+/// The first of `names` that `repo` has (hub cache or download), if any.
+fn first_hub_file(repo: &str, names: &[&str]) -> Result<Option<PathBuf>> {
+    for name in names {
+        let files = resolve_model_files(repo, &[], &[name])
+            .with_context(|| format!("--text-encoder {repo:?}"))?;
+        if let Some(p) = files.get(name) {
+            return Ok(Some(p.to_path_buf()));
         }
     }
+    Ok(None)
+}
+
+/// Said when a repo id's files were looked for in the hub cache only.
+fn offline_note() -> String {
+    let opts = crate::hub::HubOptions::from_env();
+    if opts.offline {
+        format!(
+            " in the hub cache {} (HF_HUB_OFFLINE is set: unset it to download, or pass a local \
+             folder)",
+            opts.cache_dir.display()
+        )
+    } else {
+        String::new()
+    }
+}
+
+/// Where the encoder lives and, for a repo id when `need_tokenizer`, its `tokenizer.json`.
+///
+/// A local file or folder is used as given. Otherwise `spec` is a Hugging Face repo id resolved
+/// through [`crate::hub`] (cache or download): Wan's `models_t5_umt5-xxl-enc-bf16.{safetensors,
+/// pth}`, else a transformers `model.safetensors` (or its index and shards) with `config.json`;
+/// the snapshot folder holding them is returned, so the weights are read as from a local folder.
+fn resolve_encoder(spec: &str, need_tokenizer: bool) -> Result<(PathBuf, Option<PathBuf>)> {
+    let p = PathBuf::from(spec);
+    if p.exists() {
+        return Ok((p, None));
+    }
+    let looks_like_repo = spec.split('/').count() == 2 && !spec.starts_with('.');
+    if !looks_like_repo {
+        bail!("--text-encoder {spec:?}: no such file or folder, and not a Hugging Face repo id (org/name)")
+    }
+    let weights = match first_hub_file(spec, &WAN_FILE_NAMES)? {
+        Some(w) => w,
+        None => {
+            let index = "model.safetensors.index.json";
+            let w = first_hub_file(spec, &["model.safetensors", index])?.with_context(|| {
+                format!(
+                    "--text-encoder {spec:?}: the repo has none of {}, model.safetensors or \
+                     {index}{}",
+                    WAN_FILE_NAMES.join(", "),
+                    offline_note()
+                )
+            })?;
+            if w.file_name().is_some_and(|n| n == index) {
+                let text = std::fs::read_to_string(&w)
+                    .with_context(|| format!("reading {}", w.display()))?;
+                let v: serde_json::Value = serde_json::from_str(&text)
+                    .with_context(|| format!("{}: not JSON", w.display()))?;
+                let mut shards: Vec<&str> = v
+                    .get("weight_map")
+                    .and_then(|m| m.as_object())
+                    .with_context(|| format!("{}: no \"weight_map\"", w.display()))?
+                    .values()
+                    .filter_map(|s| s.as_str())
+                    .collect();
+                shards.sort();
+                shards.dedup();
+                resolve_model_files(spec, &shards, &[])
+                    .with_context(|| format!("--text-encoder {spec:?}"))?;
+            }
+            first_hub_file(spec, &["config.json"])?;
+            w
+        }
+    };
+    let tokenizer = if need_tokenizer {
+        Some(first_hub_file(spec, &TOKENIZER_PLACES)?.with_context(|| {
+            format!(
+                "--text-encoder {spec:?}: the repo has no tokenizer.json ({}){}; pass --tokenizer",
+                TOKENIZER_PLACES.join(", "),
+                offline_note()
+            )
+        })?)
+    } else {
+        None
+    };
+    let dir = weights
+        .parent()
+        .map(Path::to_path_buf)
+        .unwrap_or_else(|| weights.clone());
+    Ok((dir, tokenizer))
 }
 
 /// Run `encode-text`.
@@ -295,7 +285,7 @@ pub fn run(args: EncodeTextArgs) -> Result<EncodeTextSummary> {
 
     // 3. Encoder and tokenizer (checked against each other before any work).
     let device = parse_device(&args.device)?;
-    let enc_path = resolve_encoder(&args.text_encoder)?;
+    let (enc_path, hub_tokenizer) = resolve_encoder(&args.text_encoder, args.tokenizer.is_none())?;
     let dtype = match args.dtype {
         TextDtype::Bf16 => DType::BF16,
         TextDtype::F32 => DType::F32,
@@ -303,7 +293,7 @@ pub fn run(args: EncodeTextArgs) -> Result<EncodeTextSummary> {
     let t0 = Instant::now();
     let text = FastWamTextEncoder::open(
         &enc_path,
-        args.tokenizer.as_deref(),
+        args.tokenizer.as_deref().or(hub_tokenizer.as_deref()),
         args.context_len,
         dtype,
         &device,
@@ -326,23 +316,14 @@ pub fn run(args: EncodeTextArgs) -> Result<EncodeTextSummary> {
         .with_context(|| format!("creating {}", args.out.display()))?;
 
     // 4. Encode in batches and write.
-    let style = match args.progress {
-        ProgressStyle::Auto if std::io::stderr().is_terminal() => ProgressStyle::Bar,
-        ProgressStyle::Auto => ProgressStyle::Lines,
-        s => s,
-    };
-    let bar = (style == ProgressStyle::Bar).then(|| {
-        let bar = indicatif::ProgressBar::new(todo.len() as u64);
-        bar.set_style(
-            indicatif::ProgressStyle::with_template(
-                "Encoding prompts [{elapsed_precise}] {wide_bar} {pos}/{len} ({per_sec}, ETA {eta})",
-            )
-            .expect("valid template"),
-        );
-        bar
-    });
+    let mut progress = Progress::new(
+        "Encoding prompts",
+        "prompts",
+        todo.len() as u64,
+        0,
+        args.progress,
+    );
     let start = Instant::now();
-    let mut done = 0usize;
     for batch in todo.chunks(args.batch_size) {
         let (hidden, tokens) = text.encode_prompts_raw(batch)?; // [b, L, d], raw (not zeroed)
         for (i, prompt) in batch.iter().enumerate() {
@@ -351,11 +332,7 @@ pub fn run(args: EncodeTextArgs) -> Result<EncodeTextSummary> {
                     "truncated to {} tokens (had {}): {prompt:?}",
                     args.context_len, tokens.n_before_truncation[i]
                 );
-                match &bar {
-                    Some(b) => b.println(&msg),
-                    None if style != ProgressStyle::None => eprintln!("{msg}"),
-                    None => {}
-                }
+                progress.println(&msg);
                 summary
                     .truncated
                     .push((prompt.clone(), tokens.n_before_truncation[i]));
@@ -384,23 +361,9 @@ pub fn run(args: EncodeTextArgs) -> Result<EncodeTextSummary> {
                 summary.new += 1;
             }
         }
-        done += batch.len();
-        match &bar {
-            Some(b) => b.inc(batch.len() as u64),
-            None if style == ProgressStyle::Lines => {
-                let secs = start.elapsed().as_secs_f64();
-                eprintln!(
-                    "Encoding prompts: {done}/{} ({:.2} prompts/s)",
-                    todo.len(),
-                    done as f64 / secs.max(1e-9)
-                );
-            }
-            None => {}
-        }
+        progress.inc(batch.len() as u64);
     }
-    if let Some(b) = &bar {
-        b.finish();
-    }
+    progress.finish();
     report(&args, &summary, todo.len(), start.elapsed().as_secs_f64());
     Ok(summary)
 }
@@ -431,19 +394,11 @@ mod tests {
     use super::*;
 
     #[test]
-    fn repo_ids_get_a_clear_error() {
-        let e = resolve_encoder("Wan-AI/Wan2.1-T2V-1.3B")
-            .unwrap_err()
-            .to_string();
-        assert!(e.contains("repo ids are not resolved yet"), "{e}");
-        let e = resolve_encoder("./nope/x/y").unwrap_err().to_string();
+    fn missing_local_paths_get_a_clear_error() {
+        // Repo ids go through the hub (tests/umt5_encode_text.rs runs them on an offline cache).
+        let e = resolve_encoder("./nope/x/y", true).unwrap_err().to_string();
         assert!(e.contains("no such file"), "{e}");
-    }
-
-    #[test]
-    fn devices_parse() {
-        assert!(parse_device("cpu").unwrap().is_cpu());
-        assert!(parse_device("tpu").is_err());
-        assert!(parse_device("cuda:x").is_err());
+        let e = resolve_encoder("a/b/c", true).unwrap_err().to_string();
+        assert!(e.contains("no such file"), "{e}");
     }
 }

@@ -101,7 +101,7 @@ impl std::fmt::Debug for Umt5Tokenizer {
 
 /// Where a model folder keeps `tokenizer.json`: itself, `google/umt5-xxl/` (Wan's folders),
 /// or `tokenizer/`.
-const TOKENIZER_PLACES: [&str; 3] = [
+pub const TOKENIZER_PLACES: [&str; 3] = [
     "tokenizer.json",
     "google/umt5-xxl/tokenizer.json",
     "tokenizer/tokenizer.json",

@@ -141,7 +141,7 @@ pub struct Umt5Weights {
 }
 
 /// File names of the encoder inside a Wan / FastWAM model folder, tried first.
-const WAN_FILE_NAMES: [&str; 2] = [
+pub const WAN_FILE_NAMES: [&str; 2] = [
     "models_t5_umt5-xxl-enc-bf16.safetensors",
     "models_t5_umt5-xxl-enc-bf16.pth",
 ];
