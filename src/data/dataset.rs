@@ -696,30 +696,23 @@ fn cell_of_field(f: &Field) -> Option<ImageCell> {
 /// Files under `root/dir` (recursively) as (path relative to root with '/' separators, path),
 /// sorted; an absent directory has none.
 fn files_under(root: &Path, dir: &str) -> Result<Vec<(String, PathBuf)>, DataError> {
-    let mut out = Vec::new();
     let start = root.join(dir);
     if !start.is_dir() {
-        return Ok(out);
+        return Ok(Vec::new());
     }
-    let mut stack = vec![start];
-    while let Some(d) = stack.pop() {
-        for entry in std::fs::read_dir(&d).map_err(|e| DataError::io(&d, e))? {
-            let entry = entry.map_err(|e| DataError::io(&d, e))?;
-            let p = entry.path();
-            if p.is_dir() {
-                stack.push(p);
-            } else {
-                let rel = p
-                    .strip_prefix(root)
-                    .unwrap_or(&p)
-                    .components()
-                    .map(|c| c.as_os_str().to_string_lossy().into_owned())
-                    .collect::<Vec<_>>()
-                    .join("/");
-                out.push((rel, p));
-            }
-        }
-    }
+    let mut out: Vec<(String, PathBuf)> = meta::files_recursive(&start)?
+        .into_iter()
+        .map(|p| {
+            let rel = p
+                .strip_prefix(root)
+                .unwrap_or(&p)
+                .components()
+                .map(|c| c.as_os_str().to_string_lossy().into_owned())
+                .collect::<Vec<_>>()
+                .join("/");
+            (rel, p)
+        })
+        .collect();
     out.sort();
     Ok(out)
 }

@@ -379,8 +379,8 @@ pub(crate) fn read_v21(
     Ok((episodes, tasks.into_iter().map(|t| t.1).collect()))
 }
 
-/// All `*.parquet` files under `dir` (recursively), sorted by path.
-pub(crate) fn parquet_files(dir: &Path) -> Result<Vec<PathBuf>, DataError> {
+/// All files under `dir` (recursively, directories left out), sorted by path.
+pub(crate) fn files_recursive(dir: &Path) -> Result<Vec<PathBuf>, DataError> {
     let mut out = Vec::new();
     let mut stack = vec![dir.to_path_buf()];
     while let Some(d) = stack.pop() {
@@ -389,13 +389,21 @@ pub(crate) fn parquet_files(dir: &Path) -> Result<Vec<PathBuf>, DataError> {
             let p = entry.path();
             if p.is_dir() {
                 stack.push(p);
-            } else if p.extension().is_some_and(|x| x == "parquet") {
+            } else {
                 out.push(p);
             }
         }
     }
     out.sort();
     Ok(out)
+}
+
+/// All `*.parquet` files under `dir` (recursively), sorted by path.
+pub(crate) fn parquet_files(dir: &Path) -> Result<Vec<PathBuf>, DataError> {
+    Ok(files_recursive(dir)?
+        .into_iter()
+        .filter(|p| p.extension().is_some_and(|x| x == "parquet"))
+        .collect())
 }
 
 /// v3.0: `meta/tasks.parquet` and the episode table `meta/episodes/chunk-*/file-*.parquet`

@@ -29,18 +29,15 @@ impl ActionDit {
     pub fn new(vb: VarBuilder, cfg: &ActionDitConfig) -> Result<Self> {
         let da = cfg.hidden_dim;
         let att = cfg.num_heads * cfg.attn_head_dim;
-        let blocks = (0..cfg.num_layers)
-            .map(|i| {
-                DitBlock::new(
-                    vb.pp("blocks").pp(i),
-                    da,
-                    att,
-                    cfg.ffn_dim,
-                    cfg.num_heads,
-                    cfg.eps,
-                )
-            })
-            .collect::<Result<Vec<_>>>()?;
+        let blocks = DitBlock::stack(
+            &vb,
+            cfg.num_layers,
+            da,
+            att,
+            cfg.ffn_dim,
+            cfg.num_heads,
+            cfg.eps,
+        )?;
         Ok(Self {
             action_encoder: Linear::new(vb.pp("action_encoder"), cfg.action_dim, da, true)?,
             text_embedding: Mlp2::new(vb.pp("text_embedding"), cfg.text_dim, da, true)?,

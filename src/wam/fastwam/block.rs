@@ -134,6 +134,30 @@ pub struct DitBlock {
 }
 
 impl DitBlock {
+    /// Read `num_layers` blocks `blocks.0 ..` under `vb` (see [`DitBlock::new`]).
+    pub fn stack(
+        vb: &VarBuilder,
+        num_layers: usize,
+        dim: usize,
+        attn_dim: usize,
+        ffn_dim: usize,
+        num_heads: usize,
+        eps: f64,
+    ) -> Result<Vec<Self>> {
+        (0..num_layers)
+            .map(|i| {
+                Self::new(
+                    vb.pp("blocks").pp(i),
+                    dim,
+                    attn_dim,
+                    ffn_dim,
+                    num_heads,
+                    eps,
+                )
+            })
+            .collect()
+    }
+
     /// Read `blocks.{i}` under `vb` for width `dim`, attention width `attn_dim`.
     pub fn new(
         vb: VarBuilder,

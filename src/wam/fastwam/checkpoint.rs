@@ -143,13 +143,14 @@ pub fn read_payload(path: &Path) -> Result<Checkpoint> {
 /// Write the tensors as safetensors under the reference's keys (`mot.<MoT key>`,
 /// `proprio_encoder.<key>`), written atomically (temp file + rename).
 pub fn save_safetensors(tensors: &BTreeMap<String, Tensor>, path: &Path) -> Result<()> {
-    let tmp = path.with_extension("safetensors.tmp");
     let map: HashMap<String, Tensor> = tensors
         .iter()
         .map(|(k, v)| Ok((k.clone(), v.to_device(&Device::Cpu)?.contiguous()?)))
         .collect::<Result<_>>()?;
-    candle_core::safetensors::save(&map, &tmp).map_err(|e| ck_err(path, e.to_string()))?;
-    std::fs::rename(&tmp, path).map_err(|source| WamError::Io {
+    crate::util::atomic_write_with(path, |tmp| {
+        candle_core::safetensors::save(&map, tmp).map_err(std::io::Error::other)
+    })
+    .map_err(|source| WamError::Io {
         path: path.display().to_string(),
         source,
     })
@@ -206,23 +207,16 @@ pub fn save_payload(
         .and_then(|s| s.to_str())
         .filter(|s| !s.is_empty())
         .unwrap_or("archive");
-    let tmp = path.with_extension("pt.tmp");
-    let io = |e: std::io::Error| WamError::Io {
+    crate::util::atomic_write_with(path, |tmp| {
+        let file = std::io::BufWriter::new(std::fs::File::create(tmp)?);
+        torch_pt::torch_save(file, &items, archive, &torch_pt::random_serialization_id())
+            .map(drop)
+            .map_err(std::io::Error::other)
+    })
+    .map_err(|source| WamError::Io {
         path: path.display().to_string(),
-        source: e,
-    };
-    let file = std::fs::File::create(&tmp).map_err(io)?;
-    let written = torch_pt::torch_save(
-        std::io::BufWriter::new(file),
-        &items,
-        archive,
-        &torch_pt::random_serialization_id(),
-    );
-    if let Err(e) = written {
-        let _ = std::fs::remove_file(&tmp);
-        return Err(ck_err(path, e));
-    }
-    std::fs::rename(&tmp, path).map_err(io)
+        source,
+    })
 }
 
 /// The video-expert prefix inside the MoT state dict.

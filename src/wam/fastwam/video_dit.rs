@@ -80,18 +80,15 @@ impl VideoDit {
         let pb = vb.pp("patch_embedding").get(dv, "bias")?;
         // Conv3d k=stride=(1,2,2) == linear on the patch flattened as (c, kh, kw).
         let patch_embedding = Linear::from_tensors(pw.reshape((dv, c * 4))?, Some(pb));
-        let blocks = (0..cfg.num_layers)
-            .map(|i| {
-                DitBlock::new(
-                    vb.pp("blocks").pp(i),
-                    dv,
-                    att,
-                    cfg.ffn_dim,
-                    cfg.num_heads,
-                    cfg.eps,
-                )
-            })
-            .collect::<Result<Vec<_>>>()?;
+        let blocks = DitBlock::stack(
+            &vb,
+            cfg.num_layers,
+            dv,
+            att,
+            cfg.ffn_dim,
+            cfg.num_heads,
+            cfg.eps,
+        )?;
         Ok(Self {
             patch_embedding,
             text_embedding: Mlp2::new(vb.pp("text_embedding"), cfg.text_dim, dv, true)?,
