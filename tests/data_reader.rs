@@ -2,8 +2,11 @@
 //! official lerobot library) and their `_reference/` (what `LeRobotDataset[index]` returns).
 //! See tests/fixtures/datasets/README.md.
 
+mod common;
+
 use std::path::{Path, PathBuf};
 
+use common::copy_dir;
 use robust_wam::data::{DataError, LeRobotDataset};
 use safetensors::{Dtype, SafeTensors};
 use serde_json::Value;
@@ -314,20 +317,6 @@ fn resolve_cameras() -> Result {
 }
 
 // ---------------------------------------------------------------- errors
-
-fn copy_dir(from: &Path, to: &Path) -> Result {
-    std::fs::create_dir_all(to)?;
-    for entry in std::fs::read_dir(from)? {
-        let entry = entry?;
-        let (src, dst) = (entry.path(), to.join(entry.file_name()));
-        if src.is_dir() {
-            copy_dir(&src, &dst)?;
-        } else {
-            std::fs::copy(&src, &dst)?;
-        }
-    }
-    Ok(())
-}
 
 fn broken_copy(name: &str) -> Result<(tempfile::TempDir, PathBuf)> {
     let tmp = tempfile::tempdir()?;

@@ -2,12 +2,15 @@
 //! shipped tiny DINOv3 teacher: agreement with HF transformers run on lerobot's own decoded
 //! frames, resume, refusal of mismatched outputs, kill -9 safety and bad-input errors.
 
+mod common;
+
 use std::fs;
 use std::path::{Path, PathBuf};
 use std::process::Command;
 use std::time::{Duration, Instant};
 
 use candle_core::Device;
+use common::copy_dir;
 use robust_wam::commands::extract_targets::{run, ComputeDtype, ExtractTargetsArgs};
 use robust_wam::targets::{StorageDtype, Targets, MANIFEST_FILE};
 use robust_wam::util::ProgressMode;
@@ -232,24 +235,11 @@ fn missing_or_non_lerobot_dataset_is_named() {
     );
 }
 
-fn copy_dir(src: &Path, dst: &Path) {
-    fs::create_dir_all(dst).unwrap();
-    for e in fs::read_dir(src).unwrap() {
-        let e = e.unwrap();
-        let to = dst.join(e.file_name());
-        if e.file_type().unwrap().is_dir() {
-            copy_dir(&e.path(), &to);
-        } else {
-            fs::copy(e.path(), &to).unwrap();
-        }
-    }
-}
-
 #[test]
 fn corrupt_video_names_file_and_episode_and_keeps_finished_work() -> anyhow::Result<()> {
     let tmp = tempfile::tempdir()?;
     let ds = tmp.path().join("ds");
-    copy_dir(&dataset("mw-v21-video"), &ds);
+    copy_dir(&dataset("mw-v21-video"), &ds)?;
     let bad = ds.join("videos/chunk-000/observation.images.gripper/episode_000004.mp4");
     let bytes = fs::read(&bad)?;
     fs::write(&bad, &bytes[..bytes.len() / 3])?;

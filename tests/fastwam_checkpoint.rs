@@ -1,20 +1,19 @@
 //! FastWAM checkpoints: the reference `.pt` payload (f32 and bf16), safetensors, strict key
 //! checks, save → load round trip, and the real LIBERO config's key/shape list (no allocation).
 
+mod common;
+
 use std::collections::HashMap;
 use std::path::{Path, PathBuf};
 
 use candle_core::{DType, Device, Tensor};
+use common::max_abs;
 use robust_wam::wam::fastwam::checkpoint::{read_checkpoint, save_safetensors};
 use robust_wam::wam::fastwam::config::FastWamConfig;
 use robust_wam::wam::fastwam::FastWam;
 
 fn fx(name: &str) -> PathBuf {
-    Path::new(concat!(
-        env!("CARGO_MANIFEST_DIR"),
-        "/tests/fixtures/fastwam"
-    ))
-    .join(name)
+    common::fixture("fastwam", name)
 }
 
 fn tiny() -> FastWamConfig {
@@ -22,19 +21,6 @@ fn tiny() -> FastWamConfig {
         &Path::new(env!("CARGO_MANIFEST_DIR")).join("configs/fastwam_tiny.yaml"),
     )
     .unwrap()
-}
-
-fn max_diff(a: &Tensor, b: &Tensor) -> f32 {
-    (a.to_dtype(DType::F32).unwrap() - b.to_dtype(DType::F32).unwrap())
-        .unwrap()
-        .abs()
-        .unwrap()
-        .flatten_all()
-        .unwrap()
-        .max(0)
-        .unwrap()
-        .to_scalar::<f32>()
-        .unwrap()
 }
 
 #[test]
@@ -52,7 +38,7 @@ fn pt_payload_f32_equals_fixture_weights() {
             .get(k)
             .unwrap_or_else(|| panic!("{k} missing from .pt"));
         assert_eq!(got.dims(), t.dims(), "{k}");
-        assert_eq!(max_diff(got, t), 0.0, "{k}");
+        assert_eq!(max_abs(got, t), 0.0, "{k}");
     }
     FastWam::load(&tiny(), &fx("checkpoint_tiny.pt"), &Device::Cpu, DType::F32).unwrap();
 }
@@ -67,7 +53,7 @@ fn pt_payload_bf16_equals_rounded_weights() {
     for (k, t) in &reference {
         let got = &ck.tensors[k];
         assert_eq!(got.dtype(), DType::BF16, "{k}");
-        assert_eq!(max_diff(got, &t.to_dtype(DType::BF16).unwrap()), 0.0, "{k}");
+        assert_eq!(max_abs(got, &t.to_dtype(DType::BF16).unwrap()), 0.0, "{k}");
     }
     // loads into an f32 model (weights upcast from bf16)
     FastWam::load(
@@ -141,7 +127,7 @@ fn save_round_trips_with_reference_keys() {
     assert_eq!(a, b, "saved keys are the reference's keys");
     for (k, t) in &reference {
         assert_eq!(back[k].dims(), t.dims());
-        assert_eq!(max_diff(&back[k], t), 0.0, "{k}");
+        assert_eq!(max_abs(&back[k], t), 0.0, "{k}");
     }
     FastWam::load(&tiny(), &p, &Device::Cpu, DType::F32).unwrap();
 }
@@ -226,7 +212,7 @@ fn pt_payload_round_trips_f32_and_bf16() {
         for (k, t) in &reference {
             assert_eq!(back.tensors[k].dtype(), t.dtype(), "{k}");
             assert_eq!(back.tensors[k].dims(), t.dims(), "{k}");
-            assert_eq!(max_diff(&back.tensors[k], t), 0.0, "{k}");
+            assert_eq!(max_abs(&back.tensors[k], t), 0.0, "{k}");
         }
     }
 }
@@ -260,7 +246,7 @@ fn wan22_base_dit_shards_load_under_the_video_prefix() {
     let got = read_wan22_video_dit(dir.path(), &cfg.video_param_shapes()).unwrap();
     assert_eq!(got.len(), 69);
     for (k, v) in &got {
-        assert_eq!(max_diff(v, &all[k]), 0.0, "{k}");
+        assert_eq!(max_abs(v, &all[k]), 0.0, "{k}");
     }
     // a shard from another config is named in the error
     let err = read_wan22_video_dit(

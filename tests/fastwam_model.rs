@@ -1,9 +1,12 @@
 //! FastWAM on synthetic configs: other head dims, the mask's consequences, cached vs joint
 //! sampling, and a non-zero gradient on every trainable tensor.
 
+mod common;
+
 use std::path::Path;
 
 use candle_core::{DType, Device, Tensor};
+use common::max_abs;
 use rand::SeedableRng;
 use robust_wam::wam::fastwam::config::FastWamConfig;
 use robust_wam::wam::fastwam::{FastWam, FastWamBatch, FastWamObservation, MotInputs};
@@ -25,19 +28,6 @@ fn randn(seed: u64, shape: &[usize]) -> Tensor {
         .map(|_| robust_wam::wam::fastwam::normal(&mut rng))
         .collect();
     Tensor::from_vec(v, shape.to_vec(), &Device::Cpu).unwrap()
-}
-
-fn max_abs(a: &Tensor, b: &Tensor) -> f32 {
-    (a - b)
-        .unwrap()
-        .abs()
-        .unwrap()
-        .flatten_all()
-        .unwrap()
-        .max(0)
-        .unwrap()
-        .to_scalar::<f32>()
-        .unwrap()
 }
 
 fn inputs(f: usize, seed: u64) -> MotInputs {

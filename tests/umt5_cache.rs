@@ -2,6 +2,8 @@
 //! an offset into a batch storage, `BoolStorage`, `.<name>.tmp/` record prefix), writing the
 //! same format, and checking our files against the reference's structure record by record.
 
+mod common;
+
 use std::path::{Path, PathBuf};
 
 use candle_core::pickle::{Object, Stack};
@@ -15,9 +17,7 @@ use robust_wam::torch_pt::{read_pt, PtDType};
 type Result<T> = std::result::Result<T, Box<dyn std::error::Error>>;
 
 fn fixture(name: &str) -> PathBuf {
-    Path::new(env!("CARGO_MANIFEST_DIR"))
-        .join("tests/fixtures/umt5")
-        .join(name)
+    common::fixture("umt5", name)
 }
 
 #[derive(serde::Deserialize)]

@@ -1,9 +1,12 @@
 //! `robust-wam encode-text` end to end on the fixture: the reference's file names, masks and
 //! (within bf16 tolerance) contexts; resume; v2.1 and v3.0 task files; bad input.
 
+mod common;
+
 use std::path::{Path, PathBuf};
 
-use candle_core::{DType, Device, IndexOp, Tensor};
+use candle_core::{DType, Device, IndexOp};
+use common::max_abs;
 use robust_wam::commands::encode_text::{
     run, CacheFormat, EncodeTextArgs, ProgressStyle, TextDtype,
 };
@@ -16,7 +19,7 @@ fn root() -> PathBuf {
 }
 
 fn fixture(name: &str) -> PathBuf {
-    root().join("tests/fixtures/umt5").join(name)
+    common::fixture("umt5", name)
 }
 
 #[derive(serde::Deserialize)]
@@ -67,14 +70,6 @@ fn args(datasets: Vec<PathBuf>, out: &Path, weights: &str, dtype: TextDtype) -> 
     }
 }
 
-fn max_abs(a: &Tensor, b: &Tensor) -> Result<f32> {
-    Ok((a.to_dtype(DType::F32)? - b.to_dtype(DType::F32)?)?
-        .abs()?
-        .flatten_all()?
-        .max(0)?
-        .to_scalar::<f32>()?)
-}
-
 fn raw_tasks() -> Result<Vec<String>> {
     let prefix = FASTWAM_PROMPT_TEMPLATE.replace("{task}", "");
     Ok(prompt_cases()?
@@ -104,13 +99,13 @@ fn writes_the_reference_cache_files_and_resumes() -> Result<()> {
         let theirs = read_cache_pt(&fixture(&format!("cache/{}", c.cache_file)), &Device::Cpu)?;
         assert_eq!(ours.mask, theirs.mask, "mask of {}", c.cache_file);
         assert_eq!(ours.context.dtype(), DType::BF16);
-        let err = max_abs(&ours.context, &theirs.context)?;
+        let err = max_abs(&ours.context, &theirs.context);
         worst = worst.max(err);
         assert!(err <= 0.1, "{}: bf16 context off by {err}", c.cache_file);
         // The safetensors twin holds the same values.
         let st_name = c.cache_file.replace(".pt", ".safetensors");
         let twin = read_cache_safetensors(&out.join(st_name), &Device::Cpu)?;
-        assert_eq!(max_abs(&twin.context, &ours.context)?, 0.0);
+        assert_eq!(max_abs(&twin.context, &ours.context), 0.0);
         assert_eq!(twin.mask, ours.mask);
     }
     println!("encode-text bf16 vs the reference's own cache files: max |Δ| = {worst:.3e}");
@@ -163,7 +158,7 @@ fn f32_compute_matches_the_f32_reference_up_to_bf16_storage() -> Result<()> {
             .join(c.cache_file.replace(".pt", ".safetensors"))
             .exists());
         let want = ref_t["prompts.last_hidden_state"].i(i)?;
-        let err = max_abs(&ours.context, &want)?;
+        let err = max_abs(&ours.context, &want);
         // bf16 storage of |x| <= 4.6 rounds by at most 2^-6 (+ f32 noise).
         assert!(err <= 0.016, "{}: off by {err}", c.cache_file);
     }
@@ -321,7 +316,7 @@ fn repo_id_resolves_through_the_hub_cache() -> Result<()> {
     .replace(".pt", ".safetensors");
     let a = read_cache_safetensors(&dir.path().join("a").join(&name), &Device::Cpu)?;
     let b = read_cache_safetensors(&dir.path().join("b").join(&name), &Device::Cpu)?;
-    assert_eq!(max_abs(&a.context, &b.context)?, 0.0);
+    assert_eq!(max_abs(&a.context, &b.context), 0.0);
     assert_eq!(a.mask, b.mask);
     Ok(())
 }

@@ -2,10 +2,13 @@
 //! (`tests/fixtures/umt5/`, see its README): f32 within 1e-4, bf16 within 0.1, plus strict
 //! loading, the transformers key layout, and a synthetic config with other widths.
 
+mod common;
+
 use std::collections::HashMap;
 use std::path::{Path, PathBuf};
 
 use candle_core::{DType, Device, Tensor};
+use common::max_abs;
 use robust_wam::text::{
     expected_tensors, relative_position_bucket, wan_to_hf, zero_padded_rows, KeyLayout, TextError,
     Umt5Config, Umt5Encoder, Umt5Weights,
@@ -14,9 +17,7 @@ use robust_wam::text::{
 type Result<T> = std::result::Result<T, Box<dyn std::error::Error>>;
 
 fn fixture(name: &str) -> PathBuf {
-    Path::new(env!("CARGO_MANIFEST_DIR"))
-        .join("tests/fixtures/umt5")
-        .join(name)
+    common::fixture("umt5", name)
 }
 
 fn cases() -> Result<HashMap<String, Tensor>> {
@@ -24,12 +25,6 @@ fn cases() -> Result<HashMap<String, Tensor>> {
         fixture("cases.safetensors"),
         &Device::Cpu,
     )?)
-}
-
-fn max_abs(a: &Tensor, b: &Tensor) -> Result<f32> {
-    let a = a.to_dtype(DType::F32)?;
-    let b = b.to_dtype(DType::F32)?;
-    Ok((a - b)?.abs()?.flatten_all()?.max(0)?.to_scalar::<f32>()?)
 }
 
 fn load(file: &str, dtype: DType) -> Result<Umt5Encoder> {
@@ -49,17 +44,17 @@ fn f32_matches_reference_on_every_case() -> Result<()> {
         let ids = &c[&format!("{case}.input_ids")];
         let mask = c.get(&format!("{case}.attention_mask"));
         let out = enc.forward(ids, mask)?;
-        let err = max_abs(&out, &c[&format!("{case}.last_hidden_state")])?;
+        let err = max_abs(&out, &c[&format!("{case}.last_hidden_state")]);
         println!("{case}: f32 last_hidden_state max |Δ| = {err:.3e}");
         assert!(err <= 1e-4, "{case}: last_hidden_state off by {err}");
         if let Some(mask) = mask {
             let ctx = zero_padded_rows(&out, mask)?;
-            let err = max_abs(&ctx, &c[&format!("{case}.context")])?;
+            let err = max_abs(&ctx, &c[&format!("{case}.context")]);
             println!("{case}: f32 context max |Δ| = {err:.3e}");
             assert!(err <= 1e-4, "{case}: context off by {err}");
             // encode() is the same post-processing; padded rows are exactly zero.
             let ctx2 = enc.encode(ids, mask)?;
-            assert_eq!(max_abs(&ctx, &ctx2)?, 0.0);
+            assert_eq!(max_abs(&ctx, &ctx2), 0.0);
         }
     }
     Ok(())
@@ -73,13 +68,13 @@ fn f32_hidden_states_and_position_bias_per_block() -> Result<()> {
         enc.forward_hidden_states(&c["short.input_ids"], Some(&c["short.attention_mask"]))?;
     assert_eq!(hidden.len(), 3);
     for (k, h) in hidden.iter().enumerate() {
-        let err = max_abs(h, &c[&format!("short.hidden_states.{k}")])?;
+        let err = max_abs(h, &c[&format!("short.hidden_states.{k}")]);
         println!("short.hidden_states.{k}: max |Δ| = {err:.3e}");
         assert!(err <= 1e-4, "hidden state {k} off by {err}");
     }
     for i in 0..2 {
         let bias = enc.position_bias(i, 12)?;
-        let err = max_abs(&bias, &c[&format!("short.position_bias.{i}")])?;
+        let err = max_abs(&bias, &c[&format!("short.position_bias.{i}")]);
         assert_eq!(err, 0.0, "position bias of block {i}");
     }
     assert!(enc.position_bias(2, 12).is_err());
@@ -109,8 +104,8 @@ fn bf16_matches_reference_bf16() -> Result<()> {
         let mask = c.get(&format!("{case}.attention_mask"));
         let out = enc.forward(ids, mask)?;
         assert_eq!(out.dtype(), DType::BF16);
-        let vs_bf16 = max_abs(&out, &c[&format!("{case}.bf16.last_hidden_state")])?;
-        let vs_f32 = max_abs(&out, &c[&format!("{case}.last_hidden_state")])?;
+        let vs_bf16 = max_abs(&out, &c[&format!("{case}.bf16.last_hidden_state")]);
+        let vs_f32 = max_abs(&out, &c[&format!("{case}.last_hidden_state")]);
         println!(
             "{case}: bf16 port vs reference bf16 {vs_bf16:.3e}, vs reference f32 {vs_f32:.3e}"
         );
@@ -118,7 +113,7 @@ fn bf16_matches_reference_bf16() -> Result<()> {
         worst = worst.max(vs_bf16);
         if let Some(mask) = mask {
             let ctx = zero_padded_rows(&out, mask)?;
-            let err = max_abs(&ctx, &c[&format!("{case}.bf16.context")])?;
+            let err = max_abs(&ctx, &c[&format!("{case}.bf16.context")]);
             assert!(err <= 0.1, "{case}: bf16 context off by {err}");
         }
     }
@@ -131,7 +126,7 @@ fn f32_port_fed_bf16_weights_is_within_bf16_tolerance() -> Result<()> {
     let c = cases()?;
     let enc = load("model_bf16.safetensors", DType::F32)?;
     let out = enc.forward(&c["pad128.input_ids"], Some(&c["pad128.attention_mask"]))?;
-    let err = max_abs(&out, &c["pad128.last_hidden_state"])?;
+    let err = max_abs(&out, &c["pad128.last_hidden_state"]);
     println!("pad128: f32 compute from bf16 weights vs reference f32 {err:.3e}");
     assert!(err <= 0.1);
     Ok(())
@@ -177,7 +172,7 @@ fn transformers_key_names_load_and_agree() -> Result<()> {
     let enc = w.load(DType::F32, &Device::Cpu)?;
     let c = cases()?;
     let out = enc.forward(&c["pad128.input_ids"], Some(&c["pad128.attention_mask"]))?;
-    let err = max_abs(&out, &c["pad128.last_hidden_state"])?;
+    let err = max_abs(&out, &c["pad128.last_hidden_state"]);
     assert!(err <= 1e-4, "HF-named load off by {err}");
     Ok(())
 }
@@ -302,7 +297,7 @@ fn synthetic_case(shared_pos: bool, hf_names: bool) -> Result<()> {
     let out = enc.forward(&ids_t, Some(&mask_t))?;
     let want = naive_forward(&cfg, &weights, &ids, &mask, b, l);
     let want = Tensor::from_vec(want, (b, l, cfg.dim), &Device::Cpu)?;
-    let err = max_abs(&out, &want)?;
+    let err = max_abs(&out, &want);
     println!("synthetic config (shared_pos {shared_pos}, HF names {hf_names}): candle vs naive max |Δ| = {err:.3e}");
     assert!(err <= 1e-4, "synthetic config off by {err}");
     Ok(())
@@ -445,7 +440,7 @@ fn wan_pth_state_dict_loads_and_agrees() -> Result<()> {
     let enc = w.load(DType::F32, &Device::Cpu)?;
     let c = cases()?;
     let out = enc.forward(&c["short.input_ids"], Some(&c["short.attention_mask"]))?;
-    let err = max_abs(&out, &c["short.last_hidden_state"])?;
+    let err = max_abs(&out, &c["short.last_hidden_state"]);
     assert!(err <= 1e-4, ".pth load off by {err}");
     Ok(())
 }
@@ -470,7 +465,7 @@ fn sharded_safetensors_folder_loads() -> Result<()> {
     let enc = w.load(DType::F32, &Device::Cpu)?;
     let c = cases()?;
     let out = enc.forward(&c["short.input_ids"], Some(&c["short.attention_mask"]))?;
-    assert!(max_abs(&out, &c["short.last_hidden_state"])? <= 1e-4);
+    assert!(max_abs(&out, &c["short.last_hidden_state"]) <= 1e-4);
     // A file that is not safetensors is named.
     let junk = dir.path().join("junk.safetensors");
     std::fs::write(&junk, b"\x10\x00\x00\x00\x00\x00\x00\x00{not json}      ")?;

@@ -1,7 +1,9 @@
 //! FastWAM's tokenizer wrapper against the fixture: cleaning, `</s>`, truncation to 127 +
 //! `</s>`, right padding with 0, the mask, and the prompts case end to end through the encoder.
 
-use std::path::{Path, PathBuf};
+mod common;
+
+use std::path::PathBuf;
 
 use candle_core::{DType, Device};
 use robust_wam::text::{
@@ -12,9 +14,7 @@ use robust_wam::text::{
 type Result<T> = std::result::Result<T, Box<dyn std::error::Error>>;
 
 fn fixture(name: &str) -> PathBuf {
-    Path::new(env!("CARGO_MANIFEST_DIR"))
-        .join("tests/fixtures/umt5")
-        .join(name)
+    common::fixture("umt5", name)
 }
 
 #[derive(serde::Deserialize)]
