@@ -1,7 +1,12 @@
-//! `robust-wam parity`: run one reference fixture case (layout of `shared/fixtures/fastwam/`:
-//! weights file + case JSON + case safetensors with `input.*` / `output.*` / `grad.*`) through our
-//! FastWAM and print the max absolute and relative error of every output; exit non-zero when any
-//! output is outside `|ours − ref| ≤ tol + tol·|ref|`.
+//! `robust-wam parity`: run reference fixture cases through our models and print the max
+//! absolute and relative error of every output; exit non-zero when any output is outside its
+//! tolerance. Two fixture layouts (`--family`, detected from the files by default):
+//! - FastWAM / Robust-WAM (`shared/fixtures/fastwam/`): weights file + case JSON + case
+//!   safetensors with `input.*` / `output.*` / `grad.*`; passes when
+//!   `|ours − ref| ≤ tol + tol·|ref|` everywhere.
+//! - umT5 (`shared/fixtures/umt5/`): weights (f32, bf16), `cases.safetensors`, `prompts.json`,
+//!   `tokenizer/`, `cache/`; our tokenizer + encoder, token ids compared exactly, f32 and bf16
+//!   outputs each against an absolute tolerance (`max |ours − ref| ≤ tol`).
 
 use std::path::PathBuf;
 
@@ -9,21 +14,46 @@ use anyhow::Context;
 use clap::Args;
 
 use crate::robust::fixture::ROBUST_CASES;
+use crate::text::fixture::{
+    is_umt5_fixture, Check, Umt5Comparison, Umt5Fixture, Umt5Tolerances, UMT5_CASES,
+};
 use crate::wam::fastwam::fixture::{run_case, Comparison, CASES};
+
+/// Which fixture layout `--fixture-dir` holds.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum)]
+pub enum Family {
+    /// umT5 when the directory holds `cases.safetensors`, `model.safetensors`, `prompts.json`
+    /// and `tokenizer/`, FastWAM otherwise.
+    Auto,
+    /// FastWAM / Robust-WAM cases (`fastwam_weights.safetensors`, `<case>.json`, ...).
+    Fastwam,
+    /// The umT5 text-encoder fixture.
+    Umt5,
+}
 
 /// Arguments of `robust-wam parity`.
 #[derive(Debug, Args)]
 pub struct ParityArgs {
-    /// Fixture directory (holds `fastwam_weights.safetensors`, `<case>.json`, `<case>.safetensors`).
+    /// Fixture directory: FastWAM (`fastwam_weights.safetensors`, `<case>.json`,
+    /// `<case>.safetensors`) or umT5 (`cases.safetensors`, `model.safetensors`, `prompts.json`,
+    /// `tokenizer/`, ...).
     #[arg(long)]
     pub fixture_dir: PathBuf,
-    /// Case: mot_forward, training_loss, action_sampling, vae_encode, robust_training_loss,
-    /// robust_ablation_no_temporal_pe; `all` runs every built case.
-    #[arg(long)]
+    /// Which layout the fixture directory has (auto: from the files present).
+    #[arg(long, value_enum, default_value_t = Family::Auto)]
+    pub family: Family,
+    /// Case. FastWAM: mot_forward, training_loss, action_sampling, vae_encode,
+    /// robust_training_loss, robust_ablation_no_temporal_pe. umT5: pad128, short, long,
+    /// prompts, buckets, cache. `all` runs every built case of the family.
+    #[arg(long, default_value = "all")]
     pub case: String,
-    /// atol = rtol.
+    /// FastWAM: atol = rtol. umT5: the absolute tolerance of the f32 outputs.
     #[arg(long, default_value_t = 1e-4)]
     pub tolerance: f64,
+    /// umT5 only: the absolute tolerance of the bf16 encoder against the reference's bf16
+    /// outputs (the fixture README's ≈ 0.1, 2 % of max |x|).
+    #[arg(long, default_value_t = 0.1)]
+    pub bf16_tolerance: f64,
     /// Print every compared tensor (default: outputs, gradients summarised).
     #[arg(long)]
     pub verbose: bool,
@@ -31,6 +61,19 @@ pub struct ParityArgs {
 
 /// Run the command.
 pub fn run(args: ParityArgs) -> anyhow::Result<()> {
+    let umt5 = match args.family {
+        Family::Umt5 => true,
+        Family::Fastwam => false,
+        Family::Auto => is_umt5_fixture(&args.fixture_dir),
+    };
+    if umt5 {
+        run_umt5(&args)
+    } else {
+        run_fastwam(&args)
+    }
+}
+
+fn run_fastwam(args: &ParityArgs) -> anyhow::Result<()> {
     let cases: Vec<&str> = if args.case == "all" {
         CASES.iter().chain(ROBUST_CASES).copied().collect()
     } else {
@@ -102,6 +145,111 @@ pub fn run(args: ParityArgs) -> anyhow::Result<()> {
             args.tolerance,
             failed.join("\n")
         );
+    }
+    Ok(())
+}
+
+fn run_umt5(args: &ParityArgs) -> anyhow::Result<()> {
+    let dir = &args.fixture_dir;
+    let cases: Vec<&str> = if args.case == "all" {
+        UMT5_CASES.to_vec()
+    } else if UMT5_CASES.contains(&args.case.as_str()) {
+        vec![args.case.as_str()]
+    } else {
+        anyhow::bail!(
+            "unknown umT5 parity case `{}`; known: {}, all",
+            args.case,
+            UMT5_CASES.join(", ")
+        )
+    };
+    let tol = Umt5Tolerances {
+        f32: args.tolerance,
+        bf16: args.bf16_tolerance,
+    };
+    let fx = Umt5Fixture::open(dir)
+        .with_context(|| format!("opening the umT5 fixture {}", dir.display()))?;
+    println!(
+        "umT5 fixture {} (pass: max_abs ≤ f32 {:.0e}, bf16 {:.0e}; exact = equal)",
+        dir.display(),
+        tol.f32,
+        tol.bf16
+    );
+    let mut failed = vec![];
+    let mut all: Vec<Umt5Comparison> = vec![];
+    for case in cases {
+        let res = fx
+            .run_case(case, tol)
+            .with_context(|| format!("umT5 parity case `{case}` in {}", dir.display()))?;
+        println!("case {case}:");
+        println!(
+            "  {:<46} {:>5} {:>8} {:>11} {:>11}  ok",
+            "tensor", "check", "numel", "max_abs", "max_rel"
+        );
+        for r in &res {
+            let c = &r.cmp;
+            println!(
+                "  {:<46} {:>5} {:>8} {:>11.3e} {:>11.3e}  {}",
+                c.name,
+                r.check.label(),
+                c.numel,
+                c.max_abs,
+                c.max_rel,
+                if c.pass { "yes" } else { "NO" }
+            );
+        }
+        let bad: Vec<String> = res
+            .iter()
+            .filter(|r| !r.cmp.pass)
+            .map(|r| {
+                format!(
+                    "{} ({} max_abs {:.3e})",
+                    r.cmp.name,
+                    r.check.label(),
+                    r.cmp.max_abs
+                )
+            })
+            .collect();
+        if bad.is_empty() {
+            let groups: Vec<String> = [
+                (Check::F32, format!(" within {:.0e}", tol.f32)),
+                (Check::Bf16, format!(" within {:.0e}", tol.bf16)),
+                (Check::Exact, " equal".to_string()),
+            ]
+            .into_iter()
+            .filter_map(|(k, how)| {
+                let n = res.iter().filter(|r| r.check == k).count();
+                (n > 0).then(|| format!("{n} {}{how}", k.label()))
+            })
+            .collect();
+            println!("  PASS: {}", groups.join(", "));
+        } else {
+            println!(
+                "  FAIL: {} of {} tensors outside tolerance",
+                bad.len(),
+                res.len()
+            );
+            failed.push(format!("{case}: {}", bad.join(", ")));
+        }
+        all.extend(res);
+    }
+    for (k, t) in [(Check::F32, tol.f32), (Check::Bf16, tol.bf16)] {
+        let group: Vec<&Umt5Comparison> = all.iter().filter(|r| r.check == k).collect();
+        if let Some(worst) = group
+            .iter()
+            .max_by(|a, b| a.cmp.max_abs.total_cmp(&b.cmp.max_abs))
+        {
+            println!(
+                "worst {}: max_abs {:.3e} ({}), tolerance {:.0e}, {} tensors",
+                k.label(),
+                worst.cmp.max_abs,
+                worst.cmp.name,
+                t,
+                group.len()
+            );
+        }
+    }
+    if !failed.is_empty() {
+        anyhow::bail!("umT5 parity above tolerance:\n{}", failed.join("\n"));
     }
     Ok(())
 }

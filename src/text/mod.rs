@@ -9,15 +9,17 @@
 //! - [`encoder`]: the blocks, key names spelled as in Wan's checkpoint.
 //! - [`weights`]: strict loading of Wan or transformers key names (`.safetensors`, `.pth`).
 //! - [`tokenizer`], [`clean`]: FastWAM's prompt template, text cleaning, truncation, padding.
+//! - [`fixture`]: the reference's umT5 fixture layout, run by `robust-wam parity`.
 //! - [`pipeline`]: a prompt's context on the fly ([`FastWamTextEncoder`]) or from the cache
 //!   ([`load_cached_context`]), as `finetune` / `predict` need it.
-//! - [`cache`] (through [`crate::torch_pt`]): the reference's cache files (`torch.save` zip) and a safetensors
-//!   twin.
+//! - [`cache`] (through [`crate::torch_pt`]): the reference's cache files (`torch.save` zip)
+//!   and a safetensors twin.
 
 pub mod cache;
 pub mod clean;
 pub mod config;
 pub mod encoder;
+pub mod fixture;
 mod html_entities;
 pub mod pipeline;
 mod streamed;
