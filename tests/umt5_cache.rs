@@ -8,6 +8,7 @@ use std::path::{Path, PathBuf};
 
 use candle_core::pickle::{Object, Stack};
 use candle_core::{DType, Device, IndexOp, Tensor};
+use common::prompt_cases;
 use robust_wam::text::{
     cache_file_name, read_cache_pt, read_cache_safetensors, safetensors_name, write_cache_pt,
     write_cache_safetensors, TextEmbedding, FASTWAM_ENC_ID,
@@ -18,22 +19,6 @@ type Result<T> = std::result::Result<T, Box<dyn std::error::Error>>;
 
 fn fixture(name: &str) -> PathBuf {
     common::fixture("umt5", name)
-}
-
-#[derive(serde::Deserialize)]
-struct PromptCase {
-    prompt: String,
-    cache_file: String,
-    cache_zip_entries: Vec<String>,
-    cache_context_storage_numel: usize,
-    cache_context_storage_offset: usize,
-    cache_mask_storage_offset: usize,
-}
-
-fn prompt_cases() -> Result<Vec<PromptCase>> {
-    Ok(serde_json::from_str(&std::fs::read_to_string(fixture(
-        "prompts.json",
-    ))?)?)
 }
 
 fn bits(t: &Tensor) -> Result<Vec<u16>> {

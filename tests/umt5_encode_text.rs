@@ -6,7 +6,7 @@ mod common;
 use std::path::{Path, PathBuf};
 
 use candle_core::{DType, Device, IndexOp};
-use common::max_abs;
+use common::{max_abs, prompt_cases};
 use robust_wam::commands::encode_text::{
     run, CacheFormat, EncodeTextArgs, ProgressStyle, TextDtype,
 };
@@ -20,18 +20,6 @@ fn root() -> PathBuf {
 
 fn fixture(name: &str) -> PathBuf {
     common::fixture("umt5", name)
-}
-
-#[derive(serde::Deserialize)]
-struct PromptCase {
-    prompt: String,
-    cache_file: String,
-}
-
-fn prompt_cases() -> Result<Vec<PromptCase>> {
-    Ok(serde_json::from_str(&std::fs::read_to_string(fixture(
-        "prompts.json",
-    ))?)?)
 }
 
 /// A v2.1 dataset (the mw-v21-video fixture's info.json and episodes.jsonl, so that

@@ -6,6 +6,7 @@ mod common;
 use std::path::PathBuf;
 
 use candle_core::{DType, Device};
+use common::prompt_cases;
 use robust_wam::text::{
     clean_whitespace, fastwam_prompt, zero_padded_rows, TextError, Umt5Tokenizer, Umt5Weights,
     CONTEXT_LEN,
@@ -15,21 +16,6 @@ type Result<T> = std::result::Result<T, Box<dyn std::error::Error>>;
 
 fn fixture(name: &str) -> PathBuf {
     common::fixture("umt5", name)
-}
-
-#[derive(serde::Deserialize)]
-struct PromptCase {
-    prompt: String,
-    cleaned: String,
-    n_tokens_before_truncation: usize,
-    n_valid: usize,
-    truncated: bool,
-}
-
-fn prompt_cases() -> Result<Vec<PromptCase>> {
-    Ok(serde_json::from_str(&std::fs::read_to_string(fixture(
-        "prompts.json",
-    ))?)?)
 }
 
 #[test]

@@ -39,3 +39,35 @@ pub fn copy_dir(from: &Path, to: &Path) -> std::io::Result<()> {
     }
     Ok(())
 }
+
+/// One prompt of `tests/fixtures/umt5/prompts.json` (the fixture README lists the fields).
+#[derive(Debug, Clone, serde::Deserialize)]
+pub struct PromptCase {
+    /// The templated prompt, before cleaning.
+    pub prompt: String,
+    /// After FastWAM's whitespace cleaning.
+    pub cleaned: String,
+    /// Tokens before truncation, `</s>` included.
+    pub n_tokens_before_truncation: usize,
+    /// Tokens kept (`mask.sum()`).
+    pub n_valid: usize,
+    /// Whether the prompt was cut to 127 + `</s>`.
+    pub truncated: bool,
+    /// The reference's cache file name.
+    pub cache_file: String,
+    /// The cache file's zip records, in order.
+    pub cache_zip_entries: Vec<String>,
+    /// Elements in the batch storage the cached context is a view of.
+    pub cache_context_storage_numel: usize,
+    /// The cached context's storage offset.
+    pub cache_context_storage_offset: usize,
+    /// The cached mask's storage offset.
+    pub cache_mask_storage_offset: usize,
+}
+
+/// The prompts of the umT5 fixture, in batch order.
+pub fn prompt_cases() -> Result<Vec<PromptCase>, Box<dyn std::error::Error>> {
+    let path = fixture("umt5", "prompts.json");
+    let text = std::fs::read_to_string(&path)?;
+    Ok(serde_json::from_str(&text).map_err(|e| format!("{}: {e}", path.display()))?)
+}
