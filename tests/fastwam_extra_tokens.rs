@@ -5,20 +5,17 @@
 //! compare `intermediate.query_out`, the stream losses, `pred_action`, the total loss, the gradient
 //! w.r.t. the queries and every base-parameter gradient.
 
-use std::path::Path;
+mod common;
 
 use candle_core::{DType, Tensor, Var, D};
-use robust_wam::wam::fastwam::fixture::{compare, Comparison, FixtureCase};
+use common::fastwam_case;
+use robust_wam::wam::fastwam::fixture::{compare, Comparison};
 use robust_wam::wam::{ExtraActionTokens, WorldActionModel};
 
 const TOL: f64 = 1e-4;
 
 fn run(case: &str, temporal_pe: bool) -> Vec<Comparison> {
-    let dir = Path::new(concat!(
-        env!("CARGO_MANIFEST_DIR"),
-        "/tests/fixtures/fastwam"
-    ));
-    let fx = FixtureCase::load(dir, case).unwrap();
+    let fx = fastwam_case(case);
     let model = fx.load_model_checked();
     let rw = &fx.json["robust_wam"];
     let positions: Vec<Option<f64>> = if temporal_pe {
@@ -181,11 +178,7 @@ fn queries_without_positions_match_ablation_fixture() {
 
 #[test]
 fn extra_tokens_leave_video_unchanged_and_change_actions() {
-    let dir = Path::new(concat!(
-        env!("CARGO_MANIFEST_DIR"),
-        "/tests/fixtures/fastwam"
-    ));
-    let fx = FixtureCase::load(dir, "robust_training_loss").unwrap();
+    let fx = fastwam_case("robust_training_loss");
     let model = fx.load_model_checked();
     let (batch, draws) = fx.training_inputs().unwrap();
     let base = model.training_forward(&batch, &draws, None).unwrap();
@@ -228,11 +221,7 @@ fn extra_tokens_leave_video_unchanged_and_change_actions() {
 
 #[test]
 fn checkpointed_step_gives_the_plain_gradients() {
-    let dir = Path::new(concat!(
-        env!("CARGO_MANIFEST_DIR"),
-        "/tests/fixtures/fastwam"
-    ));
-    let fx = FixtureCase::load(dir, "robust_training_loss").unwrap();
+    let fx = fastwam_case("robust_training_loss");
     let model = fx.load_model_checked();
     let queries = Var::from_tensor(fx.get("robust_wam.queries").unwrap()).unwrap();
     let gw = Var::from_tensor(fx.get("robust_wam.align_head.weight").unwrap()).unwrap();

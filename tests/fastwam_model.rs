@@ -6,7 +6,7 @@ mod common;
 use std::path::Path;
 
 use candle_core::{DType, Device, Tensor};
-use common::max_abs;
+use common::{fastwam_case, max_abs};
 use rand::SeedableRng;
 use robust_wam::wam::fastwam::config::FastWamConfig;
 use robust_wam::wam::fastwam::{FastWam, FastWamBatch, FastWamObservation, MotInputs};
@@ -158,16 +158,13 @@ fn every_trainable_tensor_gets_a_nonzero_gradient() {
 
 #[test]
 fn bf16_model_tracks_f32_on_the_fixture_weights() {
-    use robust_wam::wam::fastwam::fixture::FixtureCase;
-    let dir = Path::new(concat!(
-        env!("CARGO_MANIFEST_DIR"),
-        "/tests/fixtures/fastwam"
-    ));
-    let fx = FixtureCase::load(dir, "training_loss").unwrap();
+    let fx = fastwam_case("training_loss");
     let (batch, draws) = fx.training_inputs().unwrap();
-    let ck =
-        robust_wam::wam::fastwam::checkpoint::read_checkpoint(&dir.join("checkpoint_tiny_bf16.pt"))
-            .unwrap();
+    let ck = robust_wam::wam::fastwam::checkpoint::read_checkpoint(&common::fixture(
+        "fastwam",
+        "checkpoint_tiny_bf16.pt",
+    ))
+    .unwrap();
     let m16 = FastWam::from_tensors(
         fx.dit_config().unwrap(),
         ck.tensors.clone(),

@@ -3,7 +3,7 @@
 //! T_f / C / Δ run through the model with a gradient on every parameter (queries and head
 //! included), and the current-frame ablation changes only which targets are used.
 
-use std::path::Path;
+mod common;
 
 use candle_core::{DType, Tensor};
 use robust_wam::robust::fixture::case_config;
@@ -12,11 +12,7 @@ use robust_wam::wam::fastwam::fixture::FixtureCase;
 use robust_wam::wam::WorldActionModel;
 
 fn fixture(case: &str) -> FixtureCase {
-    let dir = Path::new(concat!(
-        env!("CARGO_MANIFEST_DIR"),
-        "/tests/fixtures/fastwam"
-    ));
-    FixtureCase::load(dir, case).unwrap()
+    common::fastwam_case(case)
 }
 
 fn f(t: &Tensor) -> f64 {

@@ -4,6 +4,8 @@
 //! an existing run is not overwritten; a NaN stops the run naming the step and the components;
 //! the run directory holds the config, metrics, checkpoints, `last` and the loss-curve PNG.
 
+mod common;
+
 use std::path::Path;
 
 use candle_core::{DType, Tensor};
@@ -19,11 +21,7 @@ use robust_wam::wam::fastwam::{FastWam, FastWamBatch};
 use robust_wam::wam::WorldActionModel;
 
 fn fixture() -> FixtureCase {
-    let dir = Path::new(concat!(
-        env!("CARGO_MANIFEST_DIR"),
-        "/tests/fixtures/fastwam"
-    ));
-    FixtureCase::load(dir, "robust_training_loss").unwrap()
+    common::fastwam_case("robust_training_loss")
 }
 
 /// The fixture batch for every index, its actions shifted by a small index-dependent amount so

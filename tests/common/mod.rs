@@ -7,13 +7,24 @@
 use std::path::{Path, PathBuf};
 
 use candle_core::{DType, Tensor};
+use robust_wam::wam::fastwam::fixture::FixtureCase;
 
-/// `tests/fixtures/<topic>/<name>` in this checkout.
-pub fn fixture(topic: &str, name: &str) -> PathBuf {
+/// `tests/fixtures/<topic>` in this checkout.
+pub fn fixture_dir(topic: &str) -> PathBuf {
     Path::new(env!("CARGO_MANIFEST_DIR"))
         .join("tests/fixtures")
         .join(topic)
-        .join(name)
+}
+
+/// `tests/fixtures/<topic>/<name>` in this checkout.
+pub fn fixture(topic: &str, name: &str) -> PathBuf {
+    fixture_dir(topic).join(name)
+}
+
+/// A case of the FastWAM reference fixture (`tests/fixtures/fastwam/<case>.{json,safetensors}`).
+pub fn fastwam_case(case: &str) -> FixtureCase {
+    FixtureCase::load(&fixture_dir("fastwam"), case)
+        .unwrap_or_else(|e| panic!("FastWAM fixture case {case}: {e}"))
 }
 
 /// `max |a − b|` over all elements, compared in f32; the shapes must be equal.
