@@ -76,75 +76,25 @@ fn run(case: &str, temporal_pe: bool) -> Vec<Comparison> {
     let total = (&out.loss + (&loss_align * lambda).unwrap()).unwrap();
     let grads = total.backward().unwrap();
 
+    // Every compared tensor is the fixture's tensor of the same name.
+    let cmp = |name: &str, ours: &Tensor| compare(name, ours, fx.get(name).unwrap(), TOL).unwrap();
     let mut res = vec![
-        compare(
-            "intermediate.query_out",
-            &h,
-            fx.get("intermediate.query_out").unwrap(),
-            TOL,
-        )
-        .unwrap(),
-        compare(
-            "output.loss_video",
-            out.stream("video").unwrap(),
-            fx.get("output.loss_video").unwrap(),
-            TOL,
-        )
-        .unwrap(),
-        compare(
-            "output.loss_action",
-            out.stream("action").unwrap(),
-            fx.get("output.loss_action").unwrap(),
-            TOL,
-        )
-        .unwrap(),
-        compare(
-            "output.pred_action",
-            &out.pred_action,
-            fx.get("output.pred_action").unwrap(),
-            TOL,
-        )
-        .unwrap(),
-        compare(
-            "output.cos_per_query",
-            &cos,
-            fx.get("output.cos_per_query").unwrap(),
-            TOL,
-        )
-        .unwrap(),
-        compare(
-            "output.loss_total",
-            &total,
-            fx.get("output.loss_total").unwrap(),
-            TOL,
-        )
-        .unwrap(),
+        cmp("intermediate.query_out", &h),
+        cmp("output.loss_video", out.stream("video").unwrap()),
+        cmp("output.loss_action", out.stream("action").unwrap()),
+        cmp("output.pred_action", &out.pred_action),
+        cmp("output.cos_per_query", &cos),
+        cmp("output.loss_total", &total),
     ];
     let gq = grads
         .get(queries.as_tensor())
         .expect("gradient reaches the queries");
-    res.push(
-        compare(
-            "grad.robust_wam.queries",
-            gq,
-            fx.get("grad.robust_wam.queries").unwrap(),
-            TOL,
-        )
-        .unwrap(),
-    );
+    res.push(cmp("grad.robust_wam.queries", gq));
     for (k, var) in model.trainable_vars() {
         let g = grads
             .get(var.as_tensor())
             .unwrap_or_else(|| panic!("no gradient for {k}"));
-        res.push(
-            compare(
-                &format!("grad.{k}"),
-                g,
-                fx.get(&format!("grad.{k}")).unwrap(),
-                TOL,
-            )
-            .unwrap(),
-        );
+        res.push(cmp(&format!("grad.{k}"), g));
     }
     res
 }
