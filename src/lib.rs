@@ -12,6 +12,7 @@
 //! - [`robust`]: the Robust-WAM method (queries, τ map, alignment head and loss, ablations).
 //! - [`train`]: the trainer, optimiser with savable state, schedule, run directory, metrics.
 //! - [`policy`]: inference — an exported WAM as a policy (observation in, action chunk out).
+//! - [`torch_pt`]: `torch.save` (`.pt` zip + pickle) archives, read and written without PyTorch.
 //! - [`commands`]: one module per `robust-wam` subcommand.
 //! - [`util`]: small shared helpers (atomic writes, hashing, progress).
 
@@ -24,6 +25,7 @@ pub mod robust;
 pub mod targets;
 pub mod teacher;
 pub mod text;
+pub mod torch_pt;
 pub mod train;
 pub mod util;
 pub mod wam;

@@ -5,20 +5,17 @@
 //! compare `intermediate.query_out`, the stream losses, `pred_action`, the total loss, the gradient
 //! w.r.t. the queries and every base-parameter gradient.
 
-use std::path::Path;
+mod common;
 
 use candle_core::{DType, Tensor, Var, D};
-use robust_wam::wam::fastwam::fixture::{compare, Comparison, FixtureCase};
+use common::fastwam_case;
+use robust_wam::wam::fastwam::fixture::{compare, Comparison};
 use robust_wam::wam::{ExtraActionTokens, WorldActionModel};
 
 const TOL: f64 = 1e-4;
 
 fn run(case: &str, temporal_pe: bool) -> Vec<Comparison> {
-    let dir = Path::new(concat!(
-        env!("CARGO_MANIFEST_DIR"),
-        "/tests/fixtures/fastwam"
-    ));
-    let fx = FixtureCase::load(dir, case).unwrap();
+    let fx = fastwam_case(case);
     let model = fx.load_model_checked();
     let rw = &fx.json["robust_wam"];
     let positions: Vec<Option<f64>> = if temporal_pe {
@@ -79,75 +76,25 @@ fn run(case: &str, temporal_pe: bool) -> Vec<Comparison> {
     let total = (&out.loss + (&loss_align * lambda).unwrap()).unwrap();
     let grads = total.backward().unwrap();
 
+    // Every compared tensor is the fixture's tensor of the same name.
+    let cmp = |name: &str, ours: &Tensor| compare(name, ours, fx.get(name).unwrap(), TOL).unwrap();
     let mut res = vec![
-        compare(
-            "intermediate.query_out",
-            &h,
-            fx.get("intermediate.query_out").unwrap(),
-            TOL,
-        )
-        .unwrap(),
-        compare(
-            "output.loss_video",
-            out.stream("video").unwrap(),
-            fx.get("output.loss_video").unwrap(),
-            TOL,
-        )
-        .unwrap(),
-        compare(
-            "output.loss_action",
-            out.stream("action").unwrap(),
-            fx.get("output.loss_action").unwrap(),
-            TOL,
-        )
-        .unwrap(),
-        compare(
-            "output.pred_action",
-            &out.pred_action,
-            fx.get("output.pred_action").unwrap(),
-            TOL,
-        )
-        .unwrap(),
-        compare(
-            "output.cos_per_query",
-            &cos,
-            fx.get("output.cos_per_query").unwrap(),
-            TOL,
-        )
-        .unwrap(),
-        compare(
-            "output.loss_total",
-            &total,
-            fx.get("output.loss_total").unwrap(),
-            TOL,
-        )
-        .unwrap(),
+        cmp("intermediate.query_out", &h),
+        cmp("output.loss_video", out.stream("video").unwrap()),
+        cmp("output.loss_action", out.stream("action").unwrap()),
+        cmp("output.pred_action", &out.pred_action),
+        cmp("output.cos_per_query", &cos),
+        cmp("output.loss_total", &total),
     ];
     let gq = grads
         .get(queries.as_tensor())
         .expect("gradient reaches the queries");
-    res.push(
-        compare(
-            "grad.robust_wam.queries",
-            gq,
-            fx.get("grad.robust_wam.queries").unwrap(),
-            TOL,
-        )
-        .unwrap(),
-    );
+    res.push(cmp("grad.robust_wam.queries", gq));
     for (k, var) in model.trainable_vars() {
         let g = grads
             .get(var.as_tensor())
             .unwrap_or_else(|| panic!("no gradient for {k}"));
-        res.push(
-            compare(
-                &format!("grad.{k}"),
-                g,
-                fx.get(&format!("grad.{k}")).unwrap(),
-                TOL,
-            )
-            .unwrap(),
-        );
+        res.push(cmp(&format!("grad.{k}"), g));
     }
     res
 }
@@ -181,11 +128,7 @@ fn queries_without_positions_match_ablation_fixture() {
 
 #[test]
 fn extra_tokens_leave_video_unchanged_and_change_actions() {
-    let dir = Path::new(concat!(
-        env!("CARGO_MANIFEST_DIR"),
-        "/tests/fixtures/fastwam"
-    ));
-    let fx = FixtureCase::load(dir, "robust_training_loss").unwrap();
+    let fx = fastwam_case("robust_training_loss");
     let model = fx.load_model_checked();
     let (batch, draws) = fx.training_inputs().unwrap();
     let base = model.training_forward(&batch, &draws, None).unwrap();
@@ -228,11 +171,7 @@ fn extra_tokens_leave_video_unchanged_and_change_actions() {
 
 #[test]
 fn checkpointed_step_gives_the_plain_gradients() {
-    let dir = Path::new(concat!(
-        env!("CARGO_MANIFEST_DIR"),
-        "/tests/fixtures/fastwam"
-    ));
-    let fx = FixtureCase::load(dir, "robust_training_loss").unwrap();
+    let fx = fastwam_case("robust_training_loss");
     let model = fx.load_model_checked();
     let queries = Var::from_tensor(fx.get("robust_wam.queries").unwrap()).unwrap();
     let gw = Var::from_tensor(fx.get("robust_wam.align_head.weight").unwrap()).unwrap();

@@ -1,9 +1,12 @@
 //! FastWAM on synthetic configs: other head dims, the mask's consequences, cached vs joint
 //! sampling, and a non-zero gradient on every trainable tensor.
 
+mod common;
+
 use std::path::Path;
 
 use candle_core::{DType, Device, Tensor};
+use common::{fastwam_case, max_abs};
 use rand::SeedableRng;
 use robust_wam::wam::fastwam::config::FastWamConfig;
 use robust_wam::wam::fastwam::{FastWam, FastWamBatch, FastWamObservation, MotInputs};
@@ -25,19 +28,6 @@ fn randn(seed: u64, shape: &[usize]) -> Tensor {
         .map(|_| robust_wam::wam::fastwam::normal(&mut rng))
         .collect();
     Tensor::from_vec(v, shape.to_vec(), &Device::Cpu).unwrap()
-}
-
-fn max_abs(a: &Tensor, b: &Tensor) -> f32 {
-    (a - b)
-        .unwrap()
-        .abs()
-        .unwrap()
-        .flatten_all()
-        .unwrap()
-        .max(0)
-        .unwrap()
-        .to_scalar::<f32>()
-        .unwrap()
 }
 
 fn inputs(f: usize, seed: u64) -> MotInputs {
@@ -168,16 +158,13 @@ fn every_trainable_tensor_gets_a_nonzero_gradient() {
 
 #[test]
 fn bf16_model_tracks_f32_on_the_fixture_weights() {
-    use robust_wam::wam::fastwam::fixture::FixtureCase;
-    let dir = Path::new(concat!(
-        env!("CARGO_MANIFEST_DIR"),
-        "/tests/fixtures/fastwam"
-    ));
-    let fx = FixtureCase::load(dir, "training_loss").unwrap();
+    let fx = fastwam_case("training_loss");
     let (batch, draws) = fx.training_inputs().unwrap();
-    let ck =
-        robust_wam::wam::fastwam::checkpoint::read_checkpoint(&dir.join("checkpoint_tiny_bf16.pt"))
-            .unwrap();
+    let ck = robust_wam::wam::fastwam::checkpoint::read_checkpoint(&common::fixture(
+        "fastwam",
+        "checkpoint_tiny_bf16.pt",
+    ))
+    .unwrap();
     let m16 = FastWam::from_tensors(
         fx.dit_config().unwrap(),
         ck.tensors.clone(),

@@ -2,38 +2,23 @@
 //! an offset into a batch storage, `BoolStorage`, `.<name>.tmp/` record prefix), writing the
 //! same format, and checking our files against the reference's structure record by record.
 
+mod common;
+
 use std::path::{Path, PathBuf};
 
 use candle_core::pickle::{Object, Stack};
 use candle_core::{DType, Device, IndexOp, Tensor};
-use robust_wam::text::torch_zip::{read_pt, PtDType};
+use common::prompt_cases;
 use robust_wam::text::{
     cache_file_name, read_cache_pt, read_cache_safetensors, safetensors_name, write_cache_pt,
     write_cache_safetensors, TextEmbedding, FASTWAM_ENC_ID,
 };
+use robust_wam::torch_pt::{read_pt, PtDType};
 
 type Result<T> = std::result::Result<T, Box<dyn std::error::Error>>;
 
 fn fixture(name: &str) -> PathBuf {
-    Path::new(env!("CARGO_MANIFEST_DIR"))
-        .join("tests/fixtures/umt5")
-        .join(name)
-}
-
-#[derive(serde::Deserialize)]
-struct PromptCase {
-    prompt: String,
-    cache_file: String,
-    cache_zip_entries: Vec<String>,
-    cache_context_storage_numel: usize,
-    cache_context_storage_offset: usize,
-    cache_mask_storage_offset: usize,
-}
-
-fn prompt_cases() -> Result<Vec<PromptCase>> {
-    Ok(serde_json::from_str(&std::fs::read_to_string(fixture(
-        "prompts.json",
-    ))?)?)
+    common::fixture("umt5", name)
 }
 
 fn bits(t: &Tensor) -> Result<Vec<u16>> {

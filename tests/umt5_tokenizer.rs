@@ -1,9 +1,12 @@
 //! FastWAM's tokenizer wrapper against the fixture: cleaning, `</s>`, truncation to 127 +
 //! `</s>`, right padding with 0, the mask, and the prompts case end to end through the encoder.
 
-use std::path::{Path, PathBuf};
+mod common;
+
+use std::path::PathBuf;
 
 use candle_core::{DType, Device};
+use common::prompt_cases;
 use robust_wam::text::{
     clean_whitespace, fastwam_prompt, zero_padded_rows, TextError, Umt5Tokenizer, Umt5Weights,
     CONTEXT_LEN,
@@ -12,24 +15,7 @@ use robust_wam::text::{
 type Result<T> = std::result::Result<T, Box<dyn std::error::Error>>;
 
 fn fixture(name: &str) -> PathBuf {
-    Path::new(env!("CARGO_MANIFEST_DIR"))
-        .join("tests/fixtures/umt5")
-        .join(name)
-}
-
-#[derive(serde::Deserialize)]
-struct PromptCase {
-    prompt: String,
-    cleaned: String,
-    n_tokens_before_truncation: usize,
-    n_valid: usize,
-    truncated: bool,
-}
-
-fn prompt_cases() -> Result<Vec<PromptCase>> {
-    Ok(serde_json::from_str(&std::fs::read_to_string(fixture(
-        "prompts.json",
-    ))?)?)
+    common::fixture("umt5", name)
 }
 
 #[test]

@@ -1,0 +1,84 @@
+//! Helpers shared by the integration tests: each test file that needs them says `mod common;`
+//! (Cargo builds every `tests/*.rs` as its own crate; this folder is not a test of its own).
+
+// Each test crate uses a subset of these.
+#![allow(dead_code)]
+
+use std::path::{Path, PathBuf};
+
+use candle_core::{DType, Tensor};
+use robust_wam::wam::fastwam::fixture::FixtureCase;
+
+/// `tests/fixtures/<topic>` in this checkout.
+pub fn fixture_dir(topic: &str) -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR"))
+        .join("tests/fixtures")
+        .join(topic)
+}
+
+/// `tests/fixtures/<topic>/<name>` in this checkout.
+pub fn fixture(topic: &str, name: &str) -> PathBuf {
+    fixture_dir(topic).join(name)
+}
+
+/// A case of the FastWAM reference fixture (`tests/fixtures/fastwam/<case>.{json,safetensors}`).
+pub fn fastwam_case(case: &str) -> FixtureCase {
+    FixtureCase::load(&fixture_dir("fastwam"), case)
+        .unwrap_or_else(|e| panic!("FastWAM fixture case {case}: {e}"))
+}
+
+/// `max |a − b|` over all elements, compared in f32; the shapes must be equal.
+pub fn max_abs(a: &Tensor, b: &Tensor) -> f32 {
+    assert_eq!(a.dims(), b.dims(), "shape mismatch");
+    let f = |t: &Tensor| t.to_dtype(DType::F32).expect("cast to f32");
+    (f(a) - f(b))
+        .and_then(|d| d.abs()?.flatten_all()?.max(0)?.to_scalar::<f32>())
+        .expect("max |a − b|")
+}
+
+/// Copy the folder `from` to `to`, recursively (e.g. a fixture to break in a temp dir).
+pub fn copy_dir(from: &Path, to: &Path) -> std::io::Result<()> {
+    std::fs::create_dir_all(to)?;
+    for entry in std::fs::read_dir(from)? {
+        let entry = entry?;
+        let (src, dst) = (entry.path(), to.join(entry.file_name()));
+        if src.is_dir() {
+            copy_dir(&src, &dst)?;
+        } else {
+            std::fs::copy(&src, &dst)?;
+        }
+    }
+    Ok(())
+}
+
+/// One prompt of `tests/fixtures/umt5/prompts.json` (the fixture README lists the fields).
+#[derive(Debug, Clone, serde::Deserialize)]
+pub struct PromptCase {
+    /// The templated prompt, before cleaning.
+    pub prompt: String,
+    /// After FastWAM's whitespace cleaning.
+    pub cleaned: String,
+    /// Tokens before truncation, `</s>` included.
+    pub n_tokens_before_truncation: usize,
+    /// Tokens kept (`mask.sum()`).
+    pub n_valid: usize,
+    /// Whether the prompt was cut to 127 + `</s>`.
+    pub truncated: bool,
+    /// The reference's cache file name.
+    pub cache_file: String,
+    /// The cache file's zip records, in order.
+    pub cache_zip_entries: Vec<String>,
+    /// Elements in the batch storage the cached context is a view of.
+    pub cache_context_storage_numel: usize,
+    /// The cached context's storage offset.
+    pub cache_context_storage_offset: usize,
+    /// The cached mask's storage offset.
+    pub cache_mask_storage_offset: usize,
+}
+
+/// The prompts of the umT5 fixture, in batch order.
+pub fn prompt_cases() -> Result<Vec<PromptCase>, Box<dyn std::error::Error>> {
+    let path = fixture("umt5", "prompts.json");
+    let text = std::fs::read_to_string(&path)?;
+    Ok(serde_json::from_str(&text).map_err(|e| format!("{}: {e}", path.display()))?)
+}
