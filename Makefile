@@ -3,12 +3,17 @@ CARGO ?= cargo
 
 .PHONY: test lint build demo bench fmt deps
 
-## Install the system packages the build needs (Debian/Ubuntu; run as root).
+## Install the system packages the build needs (Debian/Ubuntu; run as root), and .venv-serve.
 deps:
 	apt-get update -qq
 	DEBIAN_FRONTEND=noninteractive apt-get install -y -qq --no-install-recommends \
 		pkg-config clang libclang-dev \
-		libavcodec-dev libavformat-dev libavutil-dev libswscale-dev ffmpeg
+		libavcodec-dev libavformat-dev libavutil-dev libswscale-dev ffmpeg \
+		python3 python3-venv
+	# The `serve` interop test's client: the stock openpi-client from PyPI (it imports
+	# typing_extensions without declaring it, and needs numpy < 2).
+	test -x .venv-serve/bin/python || python3 -m venv .venv-serve
+	.venv-serve/bin/python -m pip install -q "openpi-client==0.1.2" "numpy<2" typing_extensions
 
 ## Formatting, clippy with warnings as errors, then every test.
 test: lint

@@ -11,6 +11,7 @@
 //! - [`text`]: FastWAM's umT5 text encoder, its tokenizer wrapper and text-embedding caches.
 //! - [`robust`]: the Robust-WAM method (queries, τ map, alignment head and loss, ablations).
 //! - [`train`]: the trainer, optimiser with savable state, schedule, run directory, metrics.
+//! - [`serve`]: the openpi websocket policy server behind `robust-wam serve`.
 //! - [`commands`]: one module per `robust-wam` subcommand.
 //! - [`util`]: small shared helpers (atomic writes, hashing, progress).
 
@@ -19,6 +20,7 @@ pub mod data;
 pub mod hub;
 pub mod nn;
 pub mod robust;
+pub mod serve;
 pub mod targets;
 pub mod teacher;
 pub mod text;
