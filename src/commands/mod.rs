@@ -8,6 +8,7 @@ pub mod extract_targets;
 pub mod finetune;
 pub mod parity;
 pub mod predict;
+pub mod serve;
 
 /// Post-train video World-Action Models with Robust-WAM.
 #[derive(Debug, Parser)]
@@ -29,6 +30,8 @@ enum Command {
     Export(export::ExportArgs),
     /// Sample an action chunk from an exported (or base) checkpoint for a dataset frame or given inputs.
     Predict(predict::PredictArgs),
+    /// Serve an exported checkpoint over openpi's websocket protocol (openpi-client, LIBERO).
+    Serve(serve::ServeArgs),
     /// Compare our model against a reference fixture case; exits non-zero above the tolerance.
     Parity(parity::ParityArgs),
 }
@@ -43,6 +46,7 @@ impl Cli {
             Command::Export(args) => export::run(args),
             Command::Parity(args) => parity::run(args),
             Command::Predict(args) => predict::run(args).map(|_| ()),
+            Command::Serve(args) => serve::run(args),
         }
     }
 }

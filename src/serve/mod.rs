@@ -3,6 +3,7 @@
 //! drive a Robust-WAM checkpoint. The protocol is specified in shared/serving/OPENPI_PROTOCOL.md;
 //! docs/serve.md says how to use it.
 //!
+//! - [`adapter`]: the real model behind the server ([`adapter::PolicyServer`]).
 //! - [`codec`]: msgpack frames with openpi's numpy marker maps ([`NdArray`], [`Item`]).
 //! - [`mapping`]: which observation keys feed which camera, the state and the prompt.
 //! - [`server`]: the WebSocket server ([`Server`]), generic over a [`ServePolicy`].
@@ -12,6 +13,7 @@
 //! text frame with the reason and a close with code 1011. There is no reset message, so a
 //! policy should be a pure function of the observation.
 
+pub mod adapter;
 pub mod codec;
 pub mod mapping;
 pub mod server;
