@@ -1,11 +1,14 @@
 """Drive a running `robust-wam serve` with the stock openpi-client from PyPI, as openpi's LIBERO
 example does. Run by tests/serve_openpi_client.rs with the venv that `make deps` creates:
 
-    .venv-serve/bin/python tests/serve_openpi_client.py HOST PORT MODE
+    .venv-serve/bin/python tests/serve_openpi_client.py HOST PORT MODE [DUMP_DIR]
 
 MODE `echo`: the server runs the test double of tests/serve_openpi_client.rs, whose actions are a
 known function of the observation (checked here exactly). MODE `model`: the server runs a real
-checkpoint; the actions are checked for shape, dtype, finiteness and determinism.
+checkpoint (tests/serve_cli.rs); the actions are checked for shape, dtype, finiteness and
+determinism, and with DUMP_DIR the first observation (one PNG per camera, named after the
+checkpoint's camera, plus obs.json with state, prompt and the served actions) is written there so
+the test can run `robust-wam predict` on the same input and compare.
 
 Prints one JSON line {"ok": true, "latency_ms": {...}, ...} on success; raises otherwise.
 """
@@ -13,6 +16,7 @@ Prints one JSON line {"ok": true, "latency_ms": {...}, ...} on success; raises o
 import json
 import sys
 import time
+from pathlib import Path
 
 import numpy as np
 from openpi_client import action_chunk_broker
@@ -26,8 +30,11 @@ meta = client.get_server_metadata()
 assert isinstance(meta, dict), meta
 assert meta.get("server") == "robust-wam", meta
 horizon, action_dim = int(meta["action_horizon"]), int(meta["action_dim"])
+state_dim = int(meta["state_dim"])
 if mode == "echo":
-    assert (horizon, action_dim) == (H_ECHO, A_ECHO), meta
+    assert (horizon, action_dim, state_dim) == (H_ECHO, A_ECHO, 8), meta
+n_requests = 12 if mode == "echo" else 3
+dump = Path(sys.argv[4]) if len(sys.argv) > 4 else None
 
 rng = np.random.default_rng(0)
 prompts = ["put the bowl on the plate", "open the top drawer"]
@@ -38,7 +45,8 @@ def libero_obs(i):
     return {
         "observation/image": rng.integers(0, 256, (224, 224, 3), dtype=np.uint8),
         "observation/wrist_image": rng.integers(0, 256, (224, 224, 3), dtype=np.uint8),
-        "observation/state": rng.normal(size=8).astype(np.float64),
+        # float64 on the wire, as LIBERO sends it, holding float32-exact values
+        "observation/state": rng.normal(size=state_dim).astype(np.float32).astype(np.float64),
         "prompt": prompts[i % 2],
     }
 
@@ -57,7 +65,7 @@ def expected_echo(obs):
 latencies = []
 first_obs = None
 first_actions = None
-for i in range(12):
+for i in range(n_requests):
     obs = libero_obs(i)
     t = time.perf_counter()
     out = client.infer(obs)
@@ -81,6 +89,21 @@ for i in range(12):
         np.testing.assert_allclose(actions, expected_echo(obs), rtol=0, atol=1e-5)
     if i == 0:
         first_obs, first_actions = obs, actions
+        if dump is not None:
+            from PIL import Image
+
+            dump.mkdir(parents=True, exist_ok=True)
+            for cam, key in zip(meta["cameras"], meta["image_keys"]):
+                Image.fromarray(obs[key]).save(dump / f"{cam}.png")
+            (dump / "obs.json").write_text(
+                json.dumps(
+                    {
+                        "state": [float(v) for v in obs["observation/state"]],
+                        "prompt": obs["prompt"],
+                        "actions": actions.astype(np.float64).tolist(),
+                    }
+                )
+            )
 
 # The same observation again gives the same actions (no state leaks between requests).
 again = client.infer(first_obs)["actions"]
@@ -124,7 +147,7 @@ print(
         {
             "ok": True,
             "metadata": meta,
-            "requests": len(latencies) + 1 + 1 + 2,
+            "requests": len(latencies) + 1 + 1 + 2 + 1,
             "latency_ms": {
                 "median": float(np.median(lat)),
                 "p90": float(np.percentile(lat, 90)),
