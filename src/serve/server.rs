@@ -552,6 +552,9 @@ fn classify(e: tungstenite::Error) -> End {
         tungstenite::Error::ConnectionClosed | tungstenite::Error::AlreadyClosed => {
             End::Normal("client closed")
         }
+        tungstenite::Error::Protocol(
+            tungstenite::error::ProtocolError::ResetWithoutClosingHandshake,
+        ) => End::Normal("client went away without a close frame"),
         other => End::Dropped(other.to_string()),
     }
 }
