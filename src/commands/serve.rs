@@ -110,7 +110,8 @@ pub fn run(args: ServeArgs) -> anyhow::Result<()> {
         .canonicalize()
         .with_context(|| format!("--checkpoint {}", args.checkpoint.display()))?;
     let config = ServeConfig {
-        max_message_bytes: (args.max_message_mib > 0).then(|| args.max_message_mib << 20),
+        max_message_bytes: (args.max_message_mib > 0)
+            .then_some(args.max_message_mib.saturating_mul(1 << 20)),
         api_key: args.api_key.clone(),
         ..ServeConfig::default()
     };
