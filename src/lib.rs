@@ -13,6 +13,7 @@
 //! - [`train`]: the trainer, optimiser with savable state, schedule, run directory, metrics.
 //! - [`policy`]: inference — an exported WAM as a policy (observation in, action chunk out).
 //! - [`torch_pt`]: `torch.save` (`.pt` zip + pickle) archives, read and written without PyTorch.
+//! - [`serve`]: the openpi websocket policy server behind `robust-wam serve`.
 //! - [`commands`]: one module per `robust-wam` subcommand.
 //! - [`util`]: small shared helpers (atomic writes, hashing, progress).
 
@@ -22,6 +23,7 @@ pub mod hub;
 pub mod nn;
 pub mod policy;
 pub mod robust;
+pub mod serve;
 pub mod targets;
 pub mod teacher;
 pub mod text;
