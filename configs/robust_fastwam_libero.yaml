@@ -27,6 +27,8 @@ data:
   text:
     kind: umt5_cache
     dir: data/libero_lerobot/text_embeds
+  # the 6 delta eef-pose dims are zeroed on padded steps (the reference's delta_action_dim_mask)
+  delta_action_dims: [0, 1, 2, 3, 4, 5]
 robust:
   t_f: 8
   cameras: [observation.images.image, observation.images.wrist_image]

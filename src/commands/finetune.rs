@@ -136,6 +136,9 @@ pub fn run(args: FinetuneArgs) -> anyhow::Result<()> {
     };
     pspec.write(&run.root().join(POLICY_JSON))?;
     crate::util::atomic_write(&run.root().join(MODEL_CONFIG), mtext.as_bytes())?;
+    let eval = (cfg.train.eval_every > 0)
+        .then(|| eval_hook(&mut inner, cfg.train.eval_samples, cfg.train.seed, &model))
+        .transpose()?;
     // frames, VAE latents and targets of the next micro-batches are prepared on a worker thread
     let mut src = Prefetch::spawn(move |i| inner.get(i), cfg.data.prefetch);
     let lc = LoopConfig {
@@ -157,6 +160,9 @@ pub fn run(args: FinetuneArgs) -> anyhow::Result<()> {
         run,
         resume.as_deref(),
     )?;
+    if let Some(f) = eval {
+        t.eval = Some((cfg.train.eval_every, f));
+    }
     eprintln!(
         "finetune {}: {} ({}), K = {}, λ_align = {}, steps {}..{}, run dir {}",
         cfg.name,
@@ -219,4 +225,44 @@ pub fn text_spec(cfg: &FinetuneConfig, text_dim: usize) -> anyhow::Result<TextSp
             enc_id: enc_id.clone(),
         },
     })
+}
+
+/// The evaluation hook: the action chunks the model samples (its own sampler, the run's
+/// queries, seeded noise) for `n` fixed windows spread over the dataset, against the dataset's
+/// actions, in the normalised action space, padded steps excluded: `eval_action_mse` over the
+/// chunk and `eval_action_mse_first` of its first action. The windows' inputs are prepared once.
+fn eval_hook<'a>(
+    src: &mut LeRobotSource,
+    n: usize,
+    seed: u64,
+    model: &FastWam,
+) -> anyhow::Result<crate::train::trainer::EvalFn<'a, FastWam>> {
+    use candle_core::{DType, Tensor};
+    let windows = src.spread_windows(n);
+    let (batch, _) = src.batch_of(&windows)?;
+    let obs = crate::wam::fastwam::FastWamObservation {
+        first_frame_latents: batch.clean_latents.narrow(2, 0, 1)?, // [B, z, 1, h, w]
+        context: batch.context.clone(),
+        context_mask: batch.context_mask.clone(),
+        proprio: batch.proprio.narrow(1, 0, 1)?.squeeze(1)?, // [B, P]
+    };
+    let (b, l, a) = batch.action.dims3()?;
+    let noise = crate::policy::seeded_noise(seed ^ 0x0e7a_1000, (b, l, a), model.device())?;
+    let valid = match &batch.action_is_pad {
+        Some(p) => (1.0 - p.to_dtype(DType::F32)?)?,
+        None => Tensor::ones((b, l), DType::F32, model.device())?,
+    }; // [B, L]
+    let gt = batch.action.clone();
+    let steps = model.config().num_inference_steps;
+    Ok(Box::new(move |m: &FastWam, extra| {
+        let x = m.sample_actions(&obs, &noise, steps, extra)?; // [B, L, a]
+        let se = (x - &gt)?.sqr()?.sum(2)?; // [B, L]
+        let n_valid = valid.sum_all()?.to_scalar::<f32>()?.max(1.0) as f64;
+        let mse = se.mul(&valid)?.sum_all()?.to_scalar::<f32>()? as f64 / (n_valid * a as f64);
+        let first = se.narrow(1, 0, 1)?.mean_all()?.to_scalar::<f32>()? as f64 / a as f64;
+        Ok(vec![
+            ("eval_action_mse".to_string(), mse),
+            ("eval_action_mse_first".to_string(), first),
+        ])
+    }))
 }

@@ -197,10 +197,15 @@ pub fn load_vae(path: &Path, cfg: &VaeConfig, device: &Device) -> Result<WanVaeE
     let raw: HashMap<String, Tensor> = match ext {
         "safetensors" => candle_core::safetensors::load(path, &Device::Cpu)
             .map_err(|e| file_err(path, format!("not a readable safetensors file: {e}")))?,
-        "pth" | "pt" | "bin" => candle_core::pickle::read_all_with_key(path, None)
-            .map_err(|e| file_err(path, format!("not a readable torch state dict: {e}")))?
-            .into_iter()
-            .collect(),
+        "pth" | "pt" | "bin" => {
+            let ar = crate::torch_pt::read_pt(path)
+                .map_err(|e| file_err(path, format!("not a readable torch state dict: {e}")))?;
+            let mut m = HashMap::new();
+            for (name, t, _) in &ar.tensors {
+                m.insert(name.clone(), t.to_tensor(&Device::Cpu)?);
+            }
+            m
+        }
         _ => {
             return Err(file_err(
                 path,

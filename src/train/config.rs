@@ -171,6 +171,10 @@ pub struct DataSection {
     pub prefetch: usize,
 }
 
+fn d_eval_samples() -> usize {
+    8
+}
+
 fn d_prefetch() -> usize {
     2
 }
@@ -195,9 +199,13 @@ pub struct TrainSection {
     /// Checkpoint interval (steps).
     #[serde(default = "d_save")]
     pub save_every: u64,
-    /// Evaluation interval (steps; 0 = none).
+    /// Evaluation interval (steps; 0 = none): the sampled action chunks of `eval_samples`
+    /// fixed windows against the dataset's actions (`eval_action_mse`, normalised space).
     #[serde(default)]
     pub eval_every: u64,
+    /// Windows in the evaluation set (spread evenly over the dataset).
+    #[serde(default = "d_eval_samples")]
+    pub eval_samples: usize,
     /// The run directory.
     pub output_dir: PathBuf,
     /// `cpu`, `cuda`, `cuda:N`, `metal`.

@@ -217,12 +217,31 @@ impl LeRobotSource {
 
 impl BatchSource<FastWam> for LeRobotSource {
     fn get(&mut self, index: u64) -> Result<(FastWamBatch, Option<Tensor>), TrainError> {
-        let b = self.spec.batch_size;
+        let b = self.spec.batch_size as u64;
+        let windows: Vec<(usize, usize)> = (0..b).map(|s| self.window(index * b + s)).collect();
+        self.batch_of(&windows)
+    }
+}
+
+impl LeRobotSource {
+    /// `n` windows spread evenly over the dataset (the fixed evaluation set), in order.
+    pub fn spread_windows(&self, n: usize) -> Vec<(usize, usize)> {
+        let len = self.windows.len();
+        let n = n.clamp(1, len);
+        (0..n).map(|i| self.windows[i * len / n]).collect()
+    }
+
+    /// The batch (and targets `[B, K, d_z]` when the run has queries) of the given
+    /// `(episode, t)` windows.
+    pub fn batch_of(
+        &mut self,
+        windows: &[(usize, usize)],
+    ) -> Result<(FastWamBatch, Option<Tensor>), TrainError> {
+        let b = windows.len();
         let l = self.spec.horizon;
         let (mut videos, mut ipad, mut acts, mut apad, mut props, mut ctx, mut tgts) =
             (vec![], vec![], vec![], vec![], vec![], vec![], vec![]);
-        for s in 0..b {
-            let (ep, t) = self.window(index * b as u64 + s as u64);
+        for &(ep, t) in windows {
             let info = self.ds.episode(ep).map_err(data_err)?.clone();
             let len = info.length;
             let (v, p) = self.pixels(ep, t, len)?;

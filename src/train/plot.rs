@@ -17,6 +17,7 @@ pub const CURVES: &[(&str, [u8; 3])] = &[
     ("loss_video", [30, 90, 220]),
     ("loss_action", [220, 40, 40]),
     ("loss_align", [20, 160, 60]),
+    ("eval_action_mse", [230, 140, 0]),
 ];
 
 /// Draw the curves of `metrics` (objects with `step` and the [`CURVES`] keys).

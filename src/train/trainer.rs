@@ -115,6 +115,13 @@ pub fn micro_rng(seed: u64, index: u64) -> StdRng {
     StdRng::seed_from_u64(splitmix64(seed ^ index))
 }
 
+/// An evaluation hook: (model, the queries as extra action tokens or None) → named metrics,
+/// run every `train.eval_every` steps and logged into `metrics.jsonl` (`"kind": "eval"`).
+pub type EvalFn<'a, M> = Box<
+    dyn FnMut(&M, Option<&crate::wam::ExtraActionTokens>) -> Result<Vec<(String, f64)>, TrainError>
+        + 'a,
+>;
+
 /// The trainer: a model, the Robust-WAM parameters, the optimiser and the run directory.
 pub struct Trainer<'a, M: WorldActionModel> {
     /// The WAM.
@@ -133,6 +140,8 @@ pub struct Trainer<'a, M: WorldActionModel> {
     pub run: RunDir,
     /// Optimiser steps done.
     pub step: u64,
+    /// `(every, hook)`: evaluation every `every` steps (and at the end).
+    pub eval: Option<(u64, EvalFn<'a, M>)>,
 }
 
 impl<'a, M: WorldActionModel> Trainer<'a, M> {
@@ -207,7 +216,27 @@ impl<'a, M: WorldActionModel> Trainer<'a, M> {
             cfg,
             run,
             step,
+            eval: None,
         })
+    }
+
+    /// Run the evaluation hook now and log its metrics (no-op without a hook).
+    pub fn evaluate(&mut self) -> Result<Option<Vec<(String, f64)>>, TrainError> {
+        let horizon = self.model.action_horizon();
+        let extra = match &self.params {
+            Some(p) => Some(p.extra_tokens(&self.robust, horizon)?),
+            None => None,
+        };
+        let Some((_, f)) = self.eval.as_mut() else {
+            return Ok(None);
+        };
+        let m = f(self.model, extra.as_ref())?;
+        let mut line = serde_json::json!({"step": self.step, "kind": "eval"});
+        for (k, v) in &m {
+            line[k] = serde_json::json!(v);
+        }
+        self.run.append_metrics(&line)?;
+        Ok(Some(m))
     }
 
     fn state(&self) -> TrainingState {
@@ -358,6 +387,13 @@ impl<'a, M: WorldActionModel> Trainer<'a, M> {
             if self.step.is_multiple_of(self.cfg.log_every.max(1)) || last {
                 self.run.append_metrics(&m.json())?;
                 prog.println(&m.line());
+            }
+            let every = self.eval.as_ref().map_or(0, |(e, _)| *e);
+            if every > 0 && (self.step.is_multiple_of(every) || last) {
+                if let Some(m) = self.evaluate()? {
+                    let parts: Vec<String> = m.iter().map(|(k, v)| format!("{k}:{v:.4}")).collect();
+                    prog.println(&format!("eval step:{} {}", self.step, parts.join(" ")));
+                }
             }
             if self.step.is_multiple_of(self.cfg.save_every.max(1)) || last {
                 let dir = self.save()?;
