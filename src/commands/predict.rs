@@ -63,6 +63,10 @@ pub struct PredictArgs {
     /// tokenizer.json) instead of the run's text source.
     #[arg(long)]
     pub text_encoder: Option<PathBuf>,
+    /// The tokenizer of --text-encoder (`tokenizer.json` or its folder; default: beside the
+    /// weights).
+    #[arg(long, requires = "text_encoder")]
+    pub tokenizer: Option<PathBuf>,
     /// `cpu`, `cuda`, `cuda:N`, `metal`.
     #[arg(long, default_value = "cpu")]
     pub device: String,
@@ -235,6 +239,7 @@ pub fn run(args: PredictArgs) -> anyhow::Result<PolicyOutput> {
     let opts = PolicyOptions {
         vae: args.vae.clone(),
         text_encoder: args.text_encoder.clone(),
+        text_tokenizer: args.tokenizer.clone(),
         steps: args.steps,
     };
     let t0 = std::time::Instant::now();

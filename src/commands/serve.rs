@@ -137,6 +137,7 @@ pub fn run(args: ServeArgs) -> anyhow::Result<()> {
     let opts = PolicyOptions {
         vae: args.vae.clone(),
         text_encoder: args.text_encoder.clone(),
+        text_tokenizer: None,
         steps: args.steps,
     };
     let device_name = args.device.clone();

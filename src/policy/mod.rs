@@ -316,6 +316,9 @@ pub struct PolicyOptions {
     /// Encode prompts on the fly with this umT5 encoder (a directory or weights file; the
     /// tokenizer is looked for beside it) instead of the run's text source.
     pub text_encoder: Option<PathBuf>,
+    /// The tokenizer of `text_encoder` (a `tokenizer.json` or its folder; default: beside the
+    /// weights).
+    pub text_tokenizer: Option<PathBuf>,
     /// Sampler steps (default: the model config's `num_inference_steps`).
     pub steps: Option<usize>,
 }
@@ -420,7 +423,12 @@ impl Policy {
             o => o,
         })?;
         let text = match &opts.text_encoder {
-            Some(p) => TextContext::encoder(p, spec.text.context_len(), device)?,
+            Some(p) => TextContext::encoder(
+                p,
+                opts.text_tokenizer.as_deref(),
+                spec.text.context_len(),
+                device,
+            )?,
             None => TextContext::from_spec(&spec.text, device)?,
         };
         let dim = model_config.video_dit_config.text_dim;

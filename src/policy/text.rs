@@ -119,10 +119,15 @@ impl TextContext {
         })
     }
 
-    /// An on-the-fly umT5 encoder (f32) at `path` (directory or weights file, tokenizer beside
-    /// it) with `context_len` rows.
-    pub fn encoder(path: &Path, context_len: usize, device: &Device) -> Result<Self, TextError> {
-        let enc = FastWamTextEncoder::open(path, None, context_len, DType::F32, device)?;
+    /// An on-the-fly umT5 encoder (f32) at `path` (directory or weights file) with its tokenizer
+    /// (`None`: beside the weights) and `context_len` rows.
+    pub fn encoder(
+        path: &Path,
+        tokenizer: Option<&Path>,
+        context_len: usize,
+        device: &Device,
+    ) -> Result<Self, TextError> {
+        let enc = FastWamTextEncoder::open(path, tokenizer, context_len, DType::F32, device)?;
         Ok(Self {
             kind: Kind::Encoder(Box::new(enc)),
             device: device.clone(),
