@@ -51,12 +51,13 @@ fn finetune(targets: &Path, out: &Path, ablation: &str, extra: &[&str]) {
     ok(&o, "finetune");
 }
 
-fn export(run: &Path, out: &Path) -> String {
+fn export(run: &Path, out: &Path, extra: &[&str]) -> String {
     let o = bin()
         .args(["export", "--checkpoint"])
         .arg(run.join("checkpoints/last"))
         .arg("--out")
         .arg(out)
+        .args(extra)
         .output()
         .unwrap();
     ok(&o, "export")
@@ -147,7 +148,7 @@ fn pipeline_extract_finetune_export_predict() {
         assert!(run.join(f).is_file(), "run lacks {f}");
     }
     let ex = tmp.path().join("export");
-    let log = export(&run, &ex);
+    let log = export(&run, &ex, &[]);
     assert!(log.contains("max |Δ| = 0e0"), "{log}");
     let names: Vec<String> = std::fs::read_dir(&ex)
         .unwrap()
@@ -303,8 +304,23 @@ fn pipeline_extract_finetune_export_predict() {
         assert!(e["eval_action_mse_first"].as_f64().unwrap().is_finite());
     }
     let bex = tmp.path().join("bexport");
-    let log = export(&brun, &bex);
+    let log = export(&brun, &bex, &["--reference-pt"]);
     assert!(log.contains("plain WAM checkpoint"), "{log}");
+    // the reference's payload holds exactly the export's WAM tensors
+    let mcfg = robust_wam::policy::read_model_config(&bex.join("model_config.yaml")).unwrap();
+    let pt = FastWam::load(&mcfg, &bex.join("fastwam.pt"), &Device::Cpu, DType::F32).unwrap();
+    let st: BTreeMap<String, Tensor> =
+        candle_core::safetensors::load(bex.join("model.safetensors"), &Device::Cpu)
+            .unwrap()
+            .into_iter()
+            .collect();
+    let sd = pt.state_dict();
+    assert_eq!(sd.len(), st.len());
+    for (k, v) in &st {
+        let a = v.flatten_all().unwrap().to_vec1::<f32>().unwrap();
+        let b = sd[k].flatten_all().unwrap().to_vec1::<f32>().unwrap();
+        assert_eq!(a, b, "{k}");
+    }
     assert!(!bex.join("robust_wam.json").exists());
     let bk = candle_core::safetensors::load(bex.join("model.safetensors"), &Device::Cpu).unwrap();
     assert!(!bk.keys().any(|k| k.starts_with("robust_wam.")));

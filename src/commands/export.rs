@@ -37,6 +37,12 @@ pub struct ExportArgs {
     /// The run's config (default: `config.yaml` two levels above the checkpoint).
     #[arg(long)]
     pub config: Option<PathBuf>,
+    /// Also write `fastwam.pt`: the WAM tensors in the reference's own checkpoint payload
+    /// (`FastWAM.save_checkpoint`: `mot`, `proprio_encoder`, `step`, `torch_dtype`), loadable by
+    /// the reference codebase. It holds no queries (the reference has none): for a baseline run
+    /// it is the whole model.
+    #[arg(long)]
+    pub reference_pt: bool,
 }
 
 fn bytes(t: &BTreeMap<String, Tensor>) -> usize {
@@ -145,7 +151,28 @@ pub fn run(args: ExportArgs) -> anyhow::Result<()> {
             bail!("export of `{k}` differs from the checkpoint");
         }
     }
+    let wam_for_pt = args.reference_pt.then(|| wam.clone());
     let max_diff = verify_actions(&args.out, &mcfg, wam, &all, &cfg)?;
+    if let Some(w) = wam_for_pt {
+        let step = crate::train::run::load_checkpoint(&ck, &Device::Cpu)
+            .map(|c| c.state.step as i64)
+            .unwrap_or(0);
+        let m = FastWam::from_tensors(
+            &mcfg,
+            w,
+            "checkpoint",
+            &Device::Cpu,
+            candle_core::DType::F32,
+        )?;
+        let pt = args.out.join("fastwam.pt");
+        m.save_checkpoint(&pt, step)?;
+        FastWam::load(&mcfg, &pt, &Device::Cpu, candle_core::DType::F32)
+            .context("the written fastwam.pt does not load back")?;
+        println!(
+            "wrote {} (the reference's payload, step {step}; no queries)",
+            pt.display()
+        );
+    }
     for k in dropped.keys() {
         println!("dropped {k} {:?}", dropped[k].dims());
     }
