@@ -1,5 +1,5 @@
-//! `robust-wam serve --checkpoint EXPORT_DIR [--host 127.0.0.1] [--port 8000] [--device cpu]`:
-//! an openpi websocket policy server (the stock `openpi-client` drives it; docs/serve.md).
+//! `robust-wam serve --checkpoint EXPORT_DIR | --config CONFIG.yaml [--host 127.0.0.1]
+//! [--port 8000] [--device cpu]`: an openpi websocket policy server (the stock `openpi-client` drives it; docs/serve.md).
 //! Binds the port first, then loads the policy on the model thread: clients that connect
 //! meanwhile complete the handshake at once and get the metadata frame when the model is ready.
 
@@ -10,6 +10,7 @@ use std::sync::Arc;
 use anyhow::{bail, Context};
 use clap::Args;
 
+use crate::commands::predict::policy_from_config;
 use crate::policy::{Policy, PolicyOptions};
 use crate::serve::adapter::PolicyServer;
 use crate::serve::{BoxError, ObsMapping, ServeConfig, Server};
@@ -19,8 +20,13 @@ use crate::util::parse_device;
 #[derive(Debug, Args)]
 pub struct ServeArgs {
     /// A policy directory written by `robust-wam export`.
+    #[arg(long, conflicts_with = "config", required_unless_present = "config")]
+    pub checkpoint: Option<PathBuf>,
+    /// Instead of an export: serve the base model of a finetune config (its `model.checkpoint`,
+    /// or seeded random init when null; its VAE, cameras, text source; statistics computed from
+    /// its dataset), as `robust-wam predict --config` does.
     #[arg(long)]
-    pub checkpoint: PathBuf,
+    pub config: Option<PathBuf>,
     /// Address to listen on (`0.0.0.0` to accept other machines).
     #[arg(long, default_value = "127.0.0.1")]
     pub host: String,
@@ -105,10 +111,19 @@ pub fn mapping_from_args(args: &ServeArgs, cameras: &[String]) -> anyhow::Result
 
 /// Run the command (until Ctrl-C).
 pub fn run(args: ServeArgs) -> anyhow::Result<()> {
-    let checkpoint = args
-        .checkpoint
-        .canonicalize()
-        .with_context(|| format!("--checkpoint {}", args.checkpoint.display()))?;
+    let (source, from_config) = match (&args.checkpoint, &args.config) {
+        (Some(dir), _) => (
+            dir.canonicalize()
+                .with_context(|| format!("--checkpoint {}", dir.display()))?,
+            false,
+        ),
+        (None, Some(cfg)) => (
+            cfg.canonicalize()
+                .with_context(|| format!("--config {}", cfg.display()))?,
+            true,
+        ),
+        (None, None) => bail!("pass --checkpoint EXPORT_DIR or --config CONFIG.yaml"),
+    };
     let config = ServeConfig {
         max_message_bytes: (args.max_message_mib > 0)
             .then_some(args.max_message_mib.saturating_mul(1 << 20)),
@@ -119,10 +134,12 @@ pub fn run(args: ServeArgs) -> anyhow::Result<()> {
     let server = Server::bind((args.host.as_str(), args.port), config)
         .with_context(|| format!("--host {} --port {}", args.host, args.port))?;
     let addr = server.local_addr();
-    println!(
-        "robust-wam serve: ws://{addr} (loading {})",
-        checkpoint.display()
-    );
+    let label = if from_config {
+        format!("{} (base model)", source.display())
+    } else {
+        source.display().to_string()
+    };
+    println!("robust-wam serve: ws://{addr} (loading {label})");
     let stop = server.shutdown_handle();
     let pressed = Arc::new(AtomicBool::new(false));
     ctrlc::set_handler(move || {
@@ -141,13 +158,17 @@ pub fn run(args: ServeArgs) -> anyhow::Result<()> {
     };
     let device_name = args.device.clone();
     let seed = args.seed;
-    let ck = checkpoint.clone();
     server
         .run(move || -> Result<PolicyServer, BoxError> {
             let device = parse_device(&device_name)?;
-            let policy = Policy::load_with(&ck, &device, &opts)?;
+            let policy = if from_config {
+                policy_from_config(&source, &device, &opts)
+                    .with_context(|| format!("--config {}", source.display()))?
+            } else {
+                Policy::load_with(&source, &device, &opts)?
+            };
             let mapping = mapping_from_args(&args, policy.cameras())?;
-            let served = PolicyServer::new(policy, mapping, seed, ck.display().to_string())?;
+            let served = PolicyServer::new(policy, mapping, seed, label)?;
             let m = served.mapping();
             let p = served.policy();
             println!(
