@@ -39,3 +39,4 @@ bench:
 	$(CARGO) bench --bench teacher
 	$(CARGO) bench --bench umt5
 	$(CARGO) bench --bench fastwam
+	$(CARGO) bench --bench serve
