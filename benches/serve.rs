@@ -240,6 +240,7 @@ fn bench(case: &Case) {
     decode_observation(&read_binary(&mut ws)).expect("metadata frame");
 
     let (mut rt, mut inf, mut srv_inf, mut per_req) = (vec![], vec![], vec![], vec![]);
+    let mut inf_th = vec![];
     let mut last = (vec![], vec![]);
     for i in 0..=runs {
         let t = Instant::now();
@@ -257,11 +258,22 @@ fn bench(case: &Case) {
         let t = Instant::now();
         let out = direct.infer(&input).expect("Policy::infer");
         let inf_ms = t.elapsed().as_secs_f64() * 1e3;
+        // The same call on another thread, as the server's model thread runs it.
+        let th_ms = thread::scope(|sc| {
+            sc.spawn(|| {
+                let t = Instant::now();
+                direct.infer(&input).expect("Policy::infer");
+                t.elapsed().as_secs_f64() * 1e3
+            })
+            .join()
+            .unwrap()
+        });
         if i > 0 {
             rt.push(rt_ms);
             inf.push(inf_ms);
             srv_inf.push(srv_ms);
             per_req.push(rt_ms - srv_ms);
+            inf_th.push(th_ms);
         }
         last = (actions, out.actions);
     }
@@ -279,6 +291,7 @@ fn bench(case: &Case) {
     let inf_med = median(&mut inf);
     let srv_med = median(&mut srv_inf);
     let per_req_med = median(&mut per_req);
+    let th_med = median(&mut inf_th);
     let overhead = rt_med - inf_med;
     let budget = 5.0f64.max(0.02 * inf_med);
     println!(
@@ -288,7 +301,8 @@ fn bench(case: &Case) {
     );
     println!(
         "  round trip median {rt_med:.2} ms  p90 {rt_p90:.2} ms | Policy::infer median \
-         {inf_med:.2} ms (server-side infer_ms median {srv_med:.2})"
+         {inf_med:.2} ms (on a spawned thread {th_med:.2}; server-side infer_ms median \
+         {srv_med:.2})"
     );
     println!(
         "  server overhead {overhead:.2} ms ({:.2} %), target ≤ {budget:.2} ms \
