@@ -19,9 +19,9 @@ use crate::train::data::MinMax;
 use crate::util::parse_device;
 use crate::wam::fastwam::FastWam;
 
-/// Arguments of `robust-wam predict`.
+/// Where a policy comes from and how it samples: the flags `predict` and `serve` share.
 #[derive(Debug, Args)]
-pub struct PredictArgs {
+pub struct PolicyArgs {
     /// A policy directory written by `robust-wam export`.
     #[arg(long, conflicts_with = "config", required_unless_present = "config")]
     pub checkpoint: Option<PathBuf>,
@@ -30,6 +30,73 @@ pub struct PredictArgs {
     /// statistics are computed from its dataset.
     #[arg(long)]
     pub config: Option<PathBuf>,
+    /// Seed of the initial noise (FastWAM's closed loop uses 42 on every call; `serve` uses it
+    /// for every request).
+    #[arg(long, default_value_t = 42)]
+    pub seed: u64,
+    /// Sampler steps (default: the model config's num_inference_steps).
+    #[arg(long)]
+    pub steps: Option<usize>,
+    /// VAE weights overriding policy.json's path.
+    #[arg(long)]
+    pub vae: Option<PathBuf>,
+    /// Embed the prompt on the fly with this umT5 encoder (directory with the weights and
+    /// tokenizer.json) instead of the run's text source.
+    #[arg(long)]
+    pub text_encoder: Option<PathBuf>,
+    /// The tokenizer of --text-encoder (`tokenizer.json` or its folder; default: beside the
+    /// weights).
+    #[arg(long, requires = "text_encoder")]
+    pub tokenizer: Option<PathBuf>,
+    /// `cpu`, `cuda`, `cuda:N`, `metal`.
+    #[arg(long, default_value = "cpu")]
+    pub device: String,
+}
+
+impl PolicyArgs {
+    /// The loading overrides.
+    pub fn options(&self) -> PolicyOptions {
+        PolicyOptions {
+            vae: self.vae.clone(),
+            text_encoder: self.text_encoder.clone(),
+            text_tokenizer: self.tokenizer.clone(),
+            steps: self.steps,
+        }
+    }
+
+    /// `(path, from_config)`: the export directory, or the finetune config of a base model.
+    pub fn source(&self) -> anyhow::Result<(PathBuf, bool)> {
+        match (&self.checkpoint, &self.config) {
+            (Some(dir), _) => Ok((dir.clone(), false)),
+            (None, Some(cfg)) => Ok((cfg.clone(), true)),
+            (None, None) => bail!("pass --checkpoint EXPORT_DIR or --config CONFIG.yaml"),
+        }
+    }
+}
+
+/// Load the policy at `path`: an export directory, or (`from_config`) the base model of a
+/// finetune config ([`policy_from_config`]); errors name the flag and the path.
+pub fn load_policy(
+    path: &Path,
+    from_config: bool,
+    device: &candle_core::Device,
+    opts: &PolicyOptions,
+) -> anyhow::Result<Policy> {
+    if from_config {
+        policy_from_config(path, device, opts)
+            .with_context(|| format!("--config {}", path.display()))
+    } else {
+        Policy::load_with(path, device, opts)
+            .with_context(|| format!("--checkpoint {}", path.display()))
+    }
+}
+
+/// Arguments of `robust-wam predict`.
+#[derive(Debug, Args)]
+pub struct PredictArgs {
+    /// The policy and its sampling flags.
+    #[command(flatten)]
+    pub policy: PolicyArgs,
     /// The LeRobot dataset to take the observation from (default: the one the policy was
     /// trained on).
     #[arg(long)]
@@ -50,26 +117,6 @@ pub struct PredictArgs {
     /// The task instruction (given-input mode; in dataset mode it overrides the episode's task).
     #[arg(long)]
     pub prompt: Option<String>,
-    /// Seed of the initial noise (FastWAM's closed loop uses 42 on every call).
-    #[arg(long, default_value_t = 42)]
-    pub seed: u64,
-    /// Sampler steps (default: the model config's num_inference_steps).
-    #[arg(long)]
-    pub steps: Option<usize>,
-    /// VAE weights overriding policy.json's path.
-    #[arg(long)]
-    pub vae: Option<PathBuf>,
-    /// Embed the prompt on the fly with this umT5 encoder (directory with the weights and
-    /// tokenizer.json) instead of the run's text source.
-    #[arg(long)]
-    pub text_encoder: Option<PathBuf>,
-    /// The tokenizer of --text-encoder (`tokenizer.json` or its folder; default: beside the
-    /// weights).
-    #[arg(long, requires = "text_encoder")]
-    pub tokenizer: Option<PathBuf>,
-    /// `cpu`, `cuda`, `cuda:N`, `metal`.
-    #[arg(long, default_value = "cpu")]
-    pub device: String,
     /// Also write the result as JSON here.
     #[arg(long)]
     pub out: Option<PathBuf>,
@@ -173,7 +220,7 @@ fn dataset_input(
             images,
             state,
             prompt,
-            seed: args.seed,
+            seed: args.policy.seed,
         },
         gt,
         what,
@@ -225,7 +272,7 @@ fn given_input(policy: &Policy, args: &PredictArgs) -> anyhow::Result<PolicyInpu
         images,
         state,
         prompt,
-        seed: args.seed,
+        seed: args.policy.seed,
     })
 }
 
@@ -235,26 +282,14 @@ fn rows(v: &[f32], a: usize) -> Vec<Vec<f32>> {
 
 /// Run the command.
 pub fn run(args: PredictArgs) -> anyhow::Result<PolicyOutput> {
-    let device = parse_device(&args.device)?;
-    let opts = PolicyOptions {
-        vae: args.vae.clone(),
-        text_encoder: args.text_encoder.clone(),
-        text_tokenizer: args.tokenizer.clone(),
-        steps: args.steps,
-    };
+    let device = parse_device(&args.policy.device)?;
     let t0 = std::time::Instant::now();
-    let (policy, source) = match (&args.checkpoint, &args.config) {
-        (Some(dir), _) => (
-            Policy::load_with(dir, &device, &opts)
-                .with_context(|| format!("--checkpoint {}", dir.display()))?,
-            dir.display().to_string(),
-        ),
-        (None, Some(cfg)) => (
-            policy_from_config(cfg, &device, &opts)
-                .with_context(|| format!("--config {}", cfg.display()))?,
-            format!("{} (base model)", cfg.display()),
-        ),
-        (None, None) => bail!("pass --checkpoint EXPORT_DIR or --config CONFIG.yaml"),
+    let (path, from_config) = args.policy.source()?;
+    let policy = load_policy(&path, from_config, &device, &args.policy.options())?;
+    let source = if from_config {
+        format!("{} (base model)", path.display())
+    } else {
+        path.display().to_string()
     };
     let load_s = t0.elapsed().as_secs_f64();
     let given = !args.images.is_empty() || args.state.is_some();
@@ -276,7 +311,7 @@ pub fn run(args: PredictArgs) -> anyhow::Result<PolicyOutput> {
         "predict: {source}, {} queries, {} sampler steps, seed {}; {what}; task {:?}",
         policy.num_queries(),
         policy.steps(),
-        args.seed,
+        args.policy.seed,
         input.prompt
     );
     println!(
@@ -324,7 +359,7 @@ pub fn run(args: PredictArgs) -> anyhow::Result<PolicyOutput> {
             "source": source,
             "input": what,
             "prompt": input.prompt,
-            "seed": args.seed,
+            "seed": args.policy.seed,
             "steps": policy.steps(),
             "num_queries": policy.num_queries(),
             "horizon": out.horizon,

@@ -10,8 +10,7 @@ use std::sync::Arc;
 use anyhow::{bail, Context};
 use clap::Args;
 
-use crate::commands::predict::policy_from_config;
-use crate::policy::{Policy, PolicyOptions};
+use crate::commands::predict::{load_policy, PolicyArgs};
 use crate::serve::adapter::PolicyServer;
 use crate::serve::{BoxError, ObsMapping, ServeConfig, Server};
 use crate::util::parse_device;
@@ -19,23 +18,15 @@ use crate::util::parse_device;
 /// Arguments of `robust-wam serve`.
 #[derive(Debug, Args)]
 pub struct ServeArgs {
-    /// A policy directory written by `robust-wam export`.
-    #[arg(long, conflicts_with = "config", required_unless_present = "config")]
-    pub checkpoint: Option<PathBuf>,
-    /// Instead of an export: serve the base model of a finetune config (its `model.checkpoint`,
-    /// or seeded random init when null; its VAE, cameras, text source; statistics computed from
-    /// its dataset), as `robust-wam predict --config` does.
-    #[arg(long)]
-    pub config: Option<PathBuf>,
+    /// The policy (an export, or a finetune config's base model) and its sampling flags.
+    #[command(flatten)]
+    pub policy: PolicyArgs,
     /// Address to listen on (`0.0.0.0` to accept other machines).
     #[arg(long, default_value = "127.0.0.1")]
     pub host: String,
     /// Port to listen on (0: any free port, printed at start).
     #[arg(long, default_value_t = 8000)]
     pub port: u16,
-    /// `cpu`, `cuda`, `cuda:N`, `metal`.
-    #[arg(long, default_value = "cpu")]
-    pub device: String,
     /// Observation key of a camera, `CAMERA=KEY` (repeat for every camera of the checkpoint).
     /// Default: openpi's LIBERO keys, the checkpoint's first camera ← `observation/image`, the
     /// second ← `observation/wrist_image`. Nested maps: `images/cam_high`.
@@ -55,18 +46,6 @@ pub struct ServeArgs {
     /// `default_prompt: ...`); flags given as well override it.
     #[arg(long)]
     pub mapping: Option<PathBuf>,
-    /// Seed of the initial noise, the same on every request (FastWAM's closed loop uses 42).
-    #[arg(long, default_value_t = 42)]
-    pub seed: u64,
-    /// Sampler steps (default: the model config's num_inference_steps).
-    #[arg(long)]
-    pub steps: Option<usize>,
-    /// VAE weights overriding policy.json's path.
-    #[arg(long)]
-    pub vae: Option<PathBuf>,
-    /// Embed prompts on the fly with this umT5 encoder instead of the run's text source.
-    #[arg(long)]
-    pub text_encoder: Option<PathBuf>,
     /// Require `Authorization: Api-Key KEY` from clients (openpi-client's `api_key=`).
     #[arg(long, env = "ROBUST_WAM_API_KEY", hide_env_values = true)]
     pub api_key: Option<String>,
@@ -111,19 +90,15 @@ pub fn mapping_from_args(args: &ServeArgs, cameras: &[String]) -> anyhow::Result
 
 /// Run the command (until Ctrl-C).
 pub fn run(args: ServeArgs) -> anyhow::Result<()> {
-    let (source, from_config) = match (&args.checkpoint, &args.config) {
-        (Some(dir), _) => (
-            dir.canonicalize()
-                .with_context(|| format!("--checkpoint {}", dir.display()))?,
-            false,
-        ),
-        (None, Some(cfg)) => (
-            cfg.canonicalize()
-                .with_context(|| format!("--config {}", cfg.display()))?,
-            true,
-        ),
-        (None, None) => bail!("pass --checkpoint EXPORT_DIR or --config CONFIG.yaml"),
+    let (path, from_config) = args.policy.source()?;
+    let flag = if from_config {
+        "--config"
+    } else {
+        "--checkpoint"
     };
+    let source = path
+        .canonicalize()
+        .with_context(|| format!("{flag} {}", path.display()))?;
     let config = ServeConfig {
         max_message_bytes: (args.max_message_mib > 0)
             .then_some(args.max_message_mib.saturating_mul(1 << 20)),
@@ -151,23 +126,13 @@ pub fn run(args: ServeArgs) -> anyhow::Result<()> {
         stop.shutdown();
     })
     .context("installing the Ctrl-C handler")?;
-    let opts = PolicyOptions {
-        vae: args.vae.clone(),
-        text_encoder: args.text_encoder.clone(),
-        text_tokenizer: None,
-        steps: args.steps,
-    };
-    let device_name = args.device.clone();
-    let seed = args.seed;
+    let opts = args.policy.options();
+    let device_name = args.policy.device.clone();
+    let seed = args.policy.seed;
     server
         .run(move || -> Result<PolicyServer, BoxError> {
             let device = parse_device(&device_name)?;
-            let policy = if from_config {
-                policy_from_config(&source, &device, &opts)
-                    .with_context(|| format!("--config {}", source.display()))?
-            } else {
-                Policy::load_with(&source, &device, &opts)?
-            };
+            let policy = load_policy(&source, from_config, &device, &opts)?;
             let mapping = mapping_from_args(&args, policy.cameras())?;
             let served = PolicyServer::new(policy, mapping, seed, label)?;
             let m = served.mapping();
