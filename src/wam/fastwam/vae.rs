@@ -152,13 +152,12 @@ impl VaeConfig {
 }
 
 /// Causal 3-D convolution: pad H, W by `p` symmetrically and time by `2p` zero frames in front,
-/// then a valid conv, built as a sum over the time taps of per-frame conv2d.
+/// then a valid conv ([`time_taps_conv`]).
 #[derive(Debug, Clone)]
 struct CausalConv3d {
     /// `[O, I, kt, kh, kw]`
     weight: Tensor,
     bias: Tensor,
-    kt: usize,
     pad: usize,
 }
 
@@ -167,7 +166,6 @@ impl CausalConv3d {
         Ok(Self {
             weight: vb.get((o, i, k, k, k), "weight")?,
             bias: vb.get(o, "bias")?,
-            kt: k,
             pad: k / 2,
         })
     }
@@ -179,11 +177,12 @@ impl CausalConv3d {
         } else {
             xs.clone()
         };
-        time_taps_conv(&xs, &self.weight, &self.bias, self.kt, 1, self.pad, 1)
+        time_taps_conv(&xs, &self.weight, &self.bias, 1, self.pad, 1)
     }
 }
 
-/// `y[t] = Σ_dt conv2d(x[stride·t + dt], W[:, :, dt]) + b` over a time-padded input.
+/// `y[t] = Σ_dt conv2d(x[stride·t + dt], W[:, :, dt]) + b` over a time-padded input:
+/// [`conv3d_gemm`] on the CPU in f32, [`conv3d_per_tap`] elsewhere.
 ///
 /// # Shapes
 /// `xs [B, I, T, H, W]`, `weight [O, I, kt, kh, kw]` → `[B, O, (T−kt)/stride+1, H', W']`.
@@ -191,19 +190,34 @@ fn time_taps_conv(
     xs: &Tensor,
     weight: &Tensor,
     bias: &Tensor,
-    kt: usize,
     t_stride: usize,
     pad: usize,
     stride: usize,
 ) -> Result<Tensor> {
-    if xs.device().is_cpu() && xs.dtype() == DType::F32 {
-        let o = weight.dim(0)?;
-        return conv3d_gemm(xs, weight, t_stride, pad, stride)?
-            .broadcast_add(&bias.reshape((1, o, 1, 1, 1))?);
-    }
-    let (b, c, t, h, w) = xs.dims5()?;
-    let t_out = (t - kt) / t_stride + 1;
     let o = weight.dim(0)?;
+    let y = if xs.device().is_cpu() && xs.dtype() == DType::F32 {
+        conv3d_gemm(xs, weight, t_stride, pad, stride)?
+    } else {
+        conv3d_per_tap(xs, weight, t_stride, pad, stride)?
+    };
+    y.broadcast_add(&bias.reshape((1, o, 1, 1, 1))?)
+}
+
+/// 3-D convolution (no bias) as a sum over the time taps of per-frame `Tensor::conv2d` calls
+/// (any device and dtype).
+///
+/// # Shapes
+/// `xs [B, I, T, H, W]`, `weight [O, I, kt, kh, kw]` → `[B, O, (T−kt)/ts+1, H', W']`.
+fn conv3d_per_tap(
+    xs: &Tensor,
+    weight: &Tensor,
+    t_stride: usize,
+    pad: usize,
+    stride: usize,
+) -> Result<Tensor> {
+    let (b, c, t, h, w) = xs.dims5()?;
+    let (o, _, kt, _, _) = weight.dims5()?;
+    let t_out = (t - kt) / t_stride + 1;
     let mut acc: Option<Tensor> = None;
     for dt in 0..kt {
         // frames dt, dt+s, ..., as a batch of images
@@ -222,7 +236,6 @@ fn time_taps_conv(
     }
     let y = acc.expect("kt >= 1");
     let (_, _, ho, wo) = y.dims4()?;
-    let y = y.broadcast_add(&bias.reshape((1, o, 1, 1))?)?;
     y.reshape((b, t_out, o, ho, wo))?
         .permute((0, 2, 1, 3, 4))?
         .contiguous()
@@ -406,7 +419,7 @@ impl Downsample {
                 if t < 3 {
                     return Ok(first);
                 }
-                let rest = time_taps_conv(&y, tw, tb, 3, 2, 0, 1)?;
+                let rest = time_taps_conv(&y, tw, tb, 2, 0, 1)?;
                 Tensor::cat(&[&first, &rest], 2)
             }
         }
@@ -645,109 +658,60 @@ impl WanVaeEncoder {
 mod tests {
     use super::*;
 
+    /// Seeded N(0, 1) tensors.
+    fn randn(rng: &mut rand::rngs::StdRng, dims: &[usize]) -> Tensor {
+        let n: usize = dims.iter().product();
+        let v: Vec<f32> = (0..n).map(|_| crate::wam::fastwam::normal(rng)).collect();
+        Tensor::from_vec(v, dims, &Device::Cpu).unwrap()
+    }
+
+    /// `max |a − b|`, shapes equal.
+    fn max_diff(a: &Tensor, b: &Tensor) -> f32 {
+        assert_eq!(a.dims(), b.dims());
+        (a - b)
+            .unwrap()
+            .abs()
+            .unwrap()
+            .flatten_all()
+            .unwrap()
+            .max(0)
+            .unwrap()
+            .to_scalar::<f32>()
+            .unwrap()
+    }
+
     #[test]
     fn conv2d_gemm_matches_candle_conv2d() {
-        let dev = Device::Cpu;
         let mut rng = <rand::rngs::StdRng as rand::SeedableRng>::seed_from_u64(7);
-        let mut r = |dims: &[usize]| {
-            let n: usize = dims.iter().product();
-            let v: Vec<f32> = (0..n)
-                .map(|_| crate::wam::fastwam::normal(&mut rng))
-                .collect();
-            Tensor::from_vec(v, dims, &dev).unwrap()
-        };
         for (n, c, h, w, o, k, p, s) in [
             (3, 5, 7, 9, 4, 3, 1, 1),
             (2, 4, 8, 6, 3, 3, 0, 2),
             (1, 3, 9, 9, 2, 3, 0, 2),
             (2, 6, 5, 5, 7, 1, 0, 1),
         ] {
-            let x = r(&[n, c, h, w]);
-            let kk = r(&[o, c, k, k]);
+            let x = randn(&mut rng, &[n, c, h, w]);
+            let kk = randn(&mut rng, &[o, c, k, k]);
             let want = x.conv2d(&kk, p, s, 1, 1).unwrap();
             let got = conv2d_gemm(&x, &kk, p, s).unwrap();
-            assert_eq!(want.dims(), got.dims());
-            let d = (want - got)
-                .unwrap()
-                .abs()
-                .unwrap()
-                .flatten_all()
-                .unwrap()
-                .max(0)
-                .unwrap()
-                .to_scalar::<f32>()
-                .unwrap();
+            let d = max_diff(&want, &got);
             assert!(d < 1e-4, "{n} {c} {h} {w} {o} {k} {p} {s}: {d}");
         }
     }
-}
 
-#[cfg(test)]
-mod conv3d_tests {
-    use super::*;
-
-    /// The CPU GEMM conv3d against the per-tap candle conv2d path it replaces.
+    /// The CPU GEMM conv3d against the per-tap candle conv2d path (the other devices' path).
     #[test]
     fn conv3d_gemm_matches_per_tap_conv2d() {
-        let dev = Device::Cpu;
         let mut rng = <rand::rngs::StdRng as rand::SeedableRng>::seed_from_u64(9);
-        let mut r = |dims: &[usize]| {
-            let n: usize = dims.iter().product();
-            let v: Vec<f32> = (0..n)
-                .map(|_| crate::wam::fastwam::normal(&mut rng))
-                .collect();
-            Tensor::from_vec(v, dims, &dev).unwrap()
-        };
         for (b, c, t, h, w, o, kt, k, ts, p, s) in [
             (2, 3, 5, 6, 7, 4, 3, 3, 1, 1, 1),
             (1, 4, 7, 5, 5, 3, 3, 1, 2, 0, 1),
             (2, 2, 3, 8, 8, 2, 1, 3, 1, 0, 2),
         ] {
-            let x = r(&[b, c, t, h, w]);
-            let kk = r(&[o, c, kt, k, k]);
+            let x = randn(&mut rng, &[b, c, t, h, w]);
+            let kk = randn(&mut rng, &[o, c, kt, k, k]);
             let got = conv3d_gemm(&x, &kk, ts, p, s).unwrap();
-            let to = (t - kt) / ts + 1;
-            let mut acc: Option<Tensor> = None;
-            for dt in 0..kt {
-                let idx: Vec<u32> = (0..to).map(|i| (i * ts + dt) as u32).collect();
-                let idx = Tensor::new(idx.as_slice(), &dev).unwrap();
-                let f = x
-                    .index_select(&idx, 2)
-                    .unwrap()
-                    .permute((0, 2, 1, 3, 4))
-                    .unwrap();
-                let f = f.reshape((b * to, c, h, w)).unwrap();
-                let kd = kk
-                    .narrow(2, dt, 1)
-                    .unwrap()
-                    .squeeze(2)
-                    .unwrap()
-                    .contiguous()
-                    .unwrap();
-                let y = f.conv2d(&kd, p, s, 1, 1).unwrap();
-                acc = Some(match acc {
-                    None => y,
-                    Some(a) => (a + y).unwrap(),
-                });
-            }
-            let y = acc.unwrap();
-            let (_, _, ho, wo) = y.dims4().unwrap();
-            let want = y
-                .reshape((b, to, o, ho, wo))
-                .unwrap()
-                .permute((0, 2, 1, 3, 4))
-                .unwrap();
-            assert_eq!(want.dims(), got.dims());
-            let d = (want - got)
-                .unwrap()
-                .abs()
-                .unwrap()
-                .flatten_all()
-                .unwrap()
-                .max(0)
-                .unwrap()
-                .to_scalar::<f32>()
-                .unwrap();
+            let want = conv3d_per_tap(&x, &kk, ts, p, s).unwrap();
+            let d = max_diff(&want, &got);
             assert!(d < 1e-4, "{d}");
         }
     }
