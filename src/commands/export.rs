@@ -154,9 +154,12 @@ pub fn run(args: ExportArgs) -> anyhow::Result<()> {
     let wam_for_pt = args.reference_pt.then(|| wam.clone());
     let max_diff = verify_actions(&args.out, &mcfg, wam, &all, &cfg)?;
     if let Some(w) = wam_for_pt {
-        let step = crate::train::run::load_checkpoint(&ck, &Device::Cpu)
-            .map(|c| c.state.step as i64)
-            .unwrap_or(0);
+        let sp = ck.join("training_state/state.json");
+        let state: crate::train::run::TrainingState = serde_json::from_str(
+            &std::fs::read_to_string(&sp).with_context(|| sp.display().to_string())?,
+        )
+        .with_context(|| sp.display().to_string())?;
+        let step = state.step as i64;
         let m = FastWam::from_tensors(
             &mcfg,
             w,

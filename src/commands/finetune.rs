@@ -121,19 +121,14 @@ pub fn run(args: FinetuneArgs) -> anyhow::Result<()> {
     let text = spec.text.clone();
     let mut inner = LeRobotSource::new(ds, targets, cfg.robust.clone(), vae, spec, device)?;
     // what inference needs: the statistics, cameras, text source and VAE (copied by export)
-    let pspec = PolicySpec {
-        family: cfg.model.family.clone(),
-        video_cameras: cfg.data.video_cameras.clone(),
-        image_size: cfg.data.image_size,
-        action_key: cfg.data.action_key.clone(),
-        state_key: cfg.data.state_key.clone(),
-        action_stats: inner.action_stats().clone(),
-        state_stats: inner.state_stats().clone(),
+    let pspec = policy_spec(
+        &cfg,
         text,
-        vae: vae_path,
-        vae_config: vae_cfg,
-        dataset: absolute(&cfg.data.dataset),
-    };
+        inner.action_stats().clone(),
+        inner.state_stats().clone(),
+        vae_path,
+        vae_cfg,
+    );
     pspec.write(&run.root().join(POLICY_JSON))?;
     crate::util::atomic_write(&run.root().join(MODEL_CONFIG), mtext.as_bytes())?;
     let eval = (cfg.train.eval_every > 0)
@@ -265,4 +260,29 @@ fn eval_hook<'a>(
             ("eval_action_mse_first".to_string(), first),
         ])
     }))
+}
+
+/// What inference needs from a finetune config (`policy.json`): its family, cameras, image
+/// size, columns and dataset, with the given text source, statistics and VAE.
+pub fn policy_spec(
+    cfg: &FinetuneConfig,
+    text: TextSpec,
+    action_stats: crate::policy::MinMax,
+    state_stats: crate::policy::MinMax,
+    vae: PathBuf,
+    vae_config: VaeConfig,
+) -> PolicySpec {
+    PolicySpec {
+        family: cfg.model.family.clone(),
+        video_cameras: cfg.data.video_cameras.clone(),
+        image_size: cfg.data.image_size,
+        action_key: cfg.data.action_key.clone(),
+        state_key: cfg.data.state_key.clone(),
+        action_stats,
+        state_stats,
+        text,
+        vae,
+        vae_config,
+        dataset: absolute(&cfg.data.dataset),
+    }
 }

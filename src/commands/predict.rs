@@ -11,9 +11,7 @@ use anyhow::{bail, Context};
 use clap::Args;
 
 use crate::data::LeRobotDataset;
-use crate::policy::{
-    load_vae, read_model_config, Policy, PolicyInput, PolicyOptions, PolicyOutput, PolicySpec,
-};
+use crate::policy::{read_model_config, Policy, PolicyInput, PolicyOptions, PolicyOutput};
 use crate::train::config::FinetuneConfig;
 use crate::train::data::MinMax;
 use crate::util::parse_device;
@@ -144,20 +142,14 @@ pub fn policy_from_config(
         Ok(MinMax::of(&all, dim))
     };
     let (vae, vae_config) = super::finetune::vae_of(&cfg)?;
-    load_vae(&vae, &vae_config, device)?; // fail early, naming the file
-    let spec = PolicySpec {
-        family: cfg.model.family.clone(),
-        video_cameras: cfg.data.video_cameras.clone(),
-        image_size: cfg.data.image_size,
-        action_key: cfg.data.action_key.clone(),
-        state_key: cfg.data.state_key.clone(),
-        action_stats: stats(&cfg.data.action_key)?,
-        state_stats: stats(&cfg.data.state_key)?,
-        text: super::finetune::text_spec(&cfg, mcfg.video_dit_config.text_dim)?,
+    let spec = super::finetune::policy_spec(
+        &cfg,
+        super::finetune::text_spec(&cfg, mcfg.video_dit_config.text_dim)?,
+        stats(&cfg.data.action_key)?,
+        stats(&cfg.data.state_key)?,
         vae,
         vae_config,
-        dataset: super::finetune::absolute(&cfg.data.dataset),
-    };
+    );
     let model = match &cfg.model.checkpoint {
         Some(p) => FastWam::load(&mcfg, p, device, candle_core::DType::F32)
             .with_context(|| format!("model.checkpoint {}", p.display()))?,
