@@ -7,60 +7,33 @@
 
 use std::collections::{BTreeMap, HashMap};
 use std::path::Path;
-use std::process::{Command, Output};
 
 use candle_core::{DType, Device, Tensor};
+use common::{bin, export_last, extract_tiny_targets, finetune_tiny, ok};
 use robust_wam::policy::{Policy, PolicyInput, PolicyOptions, PolicySpec};
 use robust_wam::robust::RobustParams;
 use robust_wam::train::config::FinetuneConfig;
 use robust_wam::wam::fastwam::FastWam;
 use robust_wam::wam::WorldActionModel;
 
-fn bin() -> Command {
-    let mut c = Command::new(env!("CARGO_BIN_EXE_robust-wam"));
-    c.current_dir(env!("CARGO_MANIFEST_DIR"));
-    c
-}
-
-fn ok(o: &Output, what: &str) -> String {
-    let out = String::from_utf8_lossy(&o.stdout).to_string();
-    assert!(
-        o.status.success(),
-        "{what} failed:\n{out}\n{}",
-        String::from_utf8_lossy(&o.stderr)
-    );
-    out
-}
+mod common;
 
 fn finetune(targets: &Path, out: &Path, ablation: &str, extra: &[&str]) {
-    let o = bin()
-        .args([
-            "finetune",
-            "--config",
-            "configs/robust_tiny.yaml",
-            "--progress",
-            "none",
-        ])
-        .args(["--set", &format!("data.targets={}", targets.display())])
-        .args(["--set", &format!("train.output_dir={}", out.display())])
-        .args(["--set", &format!("robust.ablation={ablation}")])
-        .args(["--set", "train.steps=2", "--set", "train.save_every=2"])
-        .args(extra)
-        .output()
-        .unwrap();
+    let o = finetune_tiny(
+        &[
+            format!("data.targets={}", targets.display()),
+            format!("train.output_dir={}", out.display()),
+            format!("robust.ablation={ablation}"),
+            "train.steps=2".into(),
+            "train.save_every=2".into(),
+        ],
+        extra,
+    );
     ok(&o, "finetune");
 }
 
 fn export(run: &Path, out: &Path, extra: &[&str]) -> String {
-    let o = bin()
-        .args(["export", "--checkpoint"])
-        .arg(run.join("checkpoints/last"))
-        .arg("--out")
-        .arg(out)
-        .args(extra)
-        .output()
-        .unwrap();
-    ok(&o, "export")
+    ok(&export_last(run, out, extra), "export")
 }
 
 fn predict_json(args: &[&str], out: &Path) -> serde_json::Value {
@@ -125,21 +98,7 @@ fn training_time_policy(run: &Path) -> Policy {
 fn pipeline_extract_finetune_export_predict() {
     let tmp = tempfile::tempdir().unwrap();
     let tg = tmp.path().join("targets");
-    let o = bin()
-        .args([
-            "extract-targets",
-            "--dataset",
-            "tests/fixtures/datasets/mw-v30-image",
-            "--teacher",
-            "tests/fixtures/dinov3/tiny_a",
-            "--progress",
-            "none",
-            "--out",
-        ])
-        .arg(&tg)
-        .output()
-        .unwrap();
-    ok(&o, "extract-targets");
+    extract_tiny_targets(&tg);
 
     // full method → export (verifies sampled actions bit-exact itself)
     let run = tmp.path().join("run");
@@ -170,13 +129,7 @@ fn pipeline_extract_finetune_export_predict() {
     assert!(keys.contains_key("robust_wam.queries"));
     assert!(!keys.keys().any(|k| k.starts_with("robust_wam.align_head")));
     // a second export into the same place is refused
-    let o = bin()
-        .args(["export", "--checkpoint"])
-        .arg(run.join("checkpoints/last"))
-        .arg("--out")
-        .arg(&ex)
-        .output()
-        .unwrap();
+    let o = export_last(&run, &ex, &[]);
     assert!(!o.status.success());
     assert!(String::from_utf8_lossy(&o.stderr).contains("already holds an export"));
 

@@ -5,22 +5,10 @@
 //! only with the encoder).
 
 use std::path::Path;
-use std::process::{Command, Output};
 
-fn bin() -> Command {
-    let mut c = Command::new(env!("CARGO_BIN_EXE_robust-wam"));
-    c.current_dir(env!("CARGO_MANIFEST_DIR"));
-    c
-}
+use common::{bin, export_last, finetune_tiny, ok};
 
-fn ok(o: &Output, what: &str) {
-    assert!(
-        o.status.success(),
-        "{what} failed:\n{}\n{}",
-        String::from_utf8_lossy(&o.stdout),
-        String::from_utf8_lossy(&o.stderr)
-    );
-}
+mod common;
 
 fn actions(p: &Path) -> Vec<f64> {
     let v: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(p).unwrap()).unwrap();
@@ -64,37 +52,23 @@ fn umt5_cache_in_finetune_and_predict_and_on_the_fly_encoding() {
     let mcfg = tmp.path().join("model.yaml");
     std::fs::write(&mcfg, m).unwrap();
     let run = tmp.path().join("run");
-    let o = bin()
-        .args([
-            "finetune",
-            "--config",
-            "configs/robust_tiny.yaml",
-            "--progress",
-            "none",
-        ])
-        .args(["--set", &format!("model.config={}", mcfg.display())])
-        .args([
-            "--set",
-            &format!("data.text={{kind: umt5_cache, dir: {}}}", text.display()),
-        ])
-        .args(["--set", "data.text_len=128"])
-        .args(["--set", "robust.ablation=baseline"])
-        .args(["--set", &format!("train.output_dir={}", run.display())])
-        .args(["--set", "train.steps=1", "--set", "train.save_every=1"])
-        .output()
-        .unwrap();
+    let o = finetune_tiny(
+        &[
+            format!("model.config={}", mcfg.display()),
+            format!("data.text={{kind: umt5_cache, dir: {}}}", text.display()),
+            "data.text_len=128".into(),
+            "robust.ablation=baseline".into(),
+            format!("train.output_dir={}", run.display()),
+            "train.steps=1".into(),
+            "train.save_every=1".into(),
+        ],
+        &[],
+    );
     ok(&o, "finetune");
     let spec = std::fs::read_to_string(run.join("policy.json")).unwrap();
     assert!(spec.contains("umt5_cache"), "{spec}");
     let ex = tmp.path().join("export");
-    let o = bin()
-        .args(["export", "--checkpoint"])
-        .arg(run.join("checkpoints/last"))
-        .arg("--out")
-        .arg(&ex)
-        .output()
-        .unwrap();
-    ok(&o, "export");
+    ok(&export_last(&run, &ex, &[]), "export");
     let predict = |extra: &[&str], out: &Path| {
         bin()
             .args(["predict", "--checkpoint"])

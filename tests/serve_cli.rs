@@ -8,11 +8,9 @@ use std::io::{BufRead, BufReader};
 use std::path::{Path, PathBuf};
 use std::process::{Command, Stdio};
 
-fn bin() -> Command {
-    let mut c = Command::new(env!("CARGO_BIN_EXE_robust-wam"));
-    c.current_dir(env!("CARGO_MANIFEST_DIR"));
-    c
-}
+use common::{bin, export_last, extract_tiny_targets, finetune_tiny, ok};
+
+mod common;
 
 fn venv_python() -> PathBuf {
     if let Some(p) = std::env::var_os("ROBUST_WAM_SERVE_PYTHON") {
@@ -27,57 +25,22 @@ fn venv_python() -> PathBuf {
     p
 }
 
-fn ok(o: &std::process::Output, what: &str) {
-    assert!(
-        o.status.success(),
-        "{what} failed:\n{}\n{}",
-        String::from_utf8_lossy(&o.stdout),
-        String::from_utf8_lossy(&o.stderr)
-    );
-}
-
 fn export(tmp: &Path) -> PathBuf {
     let tg = tmp.join("targets");
-    let o = bin()
-        .args([
-            "extract-targets",
-            "--dataset",
-            "tests/fixtures/datasets/mw-v30-image",
-            "--teacher",
-            "tests/fixtures/dinov3/tiny_a",
-            "--out",
-        ])
-        .arg(&tg)
-        .output()
-        .unwrap();
-    ok(&o, "extract-targets");
+    extract_tiny_targets(&tg);
     let run = tmp.join("run");
-    let mut c = bin();
-    c.args([
-        "finetune",
-        "--config",
-        "configs/robust_tiny.yaml",
-        "--progress",
-        "none",
-    ]);
-    for s in [
-        format!("data.targets={}", tg.display()),
-        format!("train.output_dir={}", run.display()),
-        "train.steps=1".into(),
-        "train.save_every=1".into(),
-    ] {
-        c.args(["--set", &s]);
-    }
-    ok(&c.output().unwrap(), "finetune");
+    let o = finetune_tiny(
+        &[
+            format!("data.targets={}", tg.display()),
+            format!("train.output_dir={}", run.display()),
+            "train.steps=1".into(),
+            "train.save_every=1".into(),
+        ],
+        &[],
+    );
+    ok(&o, "finetune");
     let ex = tmp.join("export");
-    let o = bin()
-        .args(["export", "--checkpoint"])
-        .arg(run.join("checkpoints/last"))
-        .arg("--out")
-        .arg(&ex)
-        .output()
-        .unwrap();
-    ok(&o, "export");
+    ok(&export_last(&run, &ex, &[]), "export");
     ex
 }
 

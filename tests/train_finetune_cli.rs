@@ -4,34 +4,20 @@
 //! bit. Also: a second fresh run into the same directory is refused.
 
 use std::path::Path;
-use std::process::Command;
 
-fn bin() -> Command {
-    let mut c = Command::new(env!("CARGO_BIN_EXE_robust-wam"));
-    c.current_dir(env!("CARGO_MANIFEST_DIR"));
-    c
-}
+mod common;
 
 fn finetune(targets: &Path, out: &Path, extra: &[&str]) -> std::process::Output {
-    let mut c = bin();
-    c.args([
-        "finetune",
-        "--config",
-        "configs/robust_tiny.yaml",
-        "--progress",
-        "none",
-    ]);
-    for s in [
-        format!("data.targets={}", targets.display()),
-        format!("train.output_dir={}", out.display()),
-        "train.steps=4".into(),
-        "train.log_every=1".into(),
-        "train.save_every=2".into(),
-    ] {
-        c.args(["--set", &s]);
-    }
-    c.args(extra);
-    c.output().unwrap()
+    common::finetune_tiny(
+        &[
+            format!("data.targets={}", targets.display()),
+            format!("train.output_dir={}", out.display()),
+            "train.steps=4".into(),
+            "train.log_every=1".into(),
+            "train.save_every=2".into(),
+        ],
+        extra,
+    )
 }
 
 fn losses(run: &Path) -> Vec<(u64, u64)> {
@@ -52,19 +38,7 @@ fn losses(run: &Path) -> Vec<(u64, u64)> {
 fn finetune_resume_matches_uninterrupted_run() {
     let tmp = tempfile::tempdir().unwrap();
     let tg = tmp.path().join("targets");
-    let o = bin()
-        .args([
-            "extract-targets",
-            "--dataset",
-            "tests/fixtures/datasets/mw-v30-image",
-            "--teacher",
-            "tests/fixtures/dinov3/tiny_a",
-            "--out",
-        ])
-        .arg(&tg)
-        .output()
-        .unwrap();
-    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    common::extract_tiny_targets(&tg);
     let a = tmp.path().join("a");
     let o = finetune(&tg, &a, &[]);
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
@@ -98,7 +72,7 @@ fn finetune_resume_matches_uninterrupted_run() {
     assert!(m["loss_align"].as_f64().unwrap() > 0.0);
     // export: the WAM + queries, no head, no training state
     let ex = tmp.path().join("export");
-    let o = bin()
+    let o = common::bin()
         .args(["export", "--checkpoint"])
         .arg(a.join("checkpoints/last"))
         .arg("--out")
@@ -121,7 +95,7 @@ fn finetune_resume_matches_uninterrupted_run() {
         serde_json::json!([1.0, 1.0, 3.0, 3.0, 5.0, 5.0, 7.0, 7.0])
     );
     // refuses to overwrite an export
-    let o = bin()
+    let o = common::bin()
         .args(["export", "--checkpoint"])
         .arg(a.join("checkpoints/last"))
         .arg("--out")

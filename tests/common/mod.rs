@@ -82,3 +82,69 @@ pub fn prompt_cases() -> Result<Vec<PromptCase>, Box<dyn std::error::Error>> {
     let text = std::fs::read_to_string(&path)?;
     Ok(serde_json::from_str(&text).map_err(|e| format!("{}: {e}", path.display()))?)
 }
+
+/// The `robust-wam` binary, run from the checkout's root.
+pub fn bin() -> std::process::Command {
+    let mut c = std::process::Command::new(env!("CARGO_BIN_EXE_robust-wam"));
+    c.current_dir(env!("CARGO_MANIFEST_DIR"));
+    c
+}
+
+/// Assert that a command succeeded (printing its stdout and stderr otherwise); its stdout.
+pub fn ok(o: &std::process::Output, what: &str) -> String {
+    let out = String::from_utf8_lossy(&o.stdout).to_string();
+    assert!(
+        o.status.success(),
+        "{what} failed:\n{out}\n{}",
+        String::from_utf8_lossy(&o.stderr)
+    );
+    out
+}
+
+/// `extract-targets` of the committed MetaWorld image dataset with the tiny DINOv3 into `out`.
+pub fn extract_tiny_targets(out: &Path) {
+    let o = bin()
+        .args([
+            "extract-targets",
+            "--dataset",
+            "tests/fixtures/datasets/mw-v30-image",
+            "--teacher",
+            "tests/fixtures/dinov3/tiny_a",
+            "--progress",
+            "none",
+            "--out",
+        ])
+        .arg(out)
+        .output()
+        .unwrap();
+    ok(&o, "extract-targets");
+}
+
+/// `finetune --config configs/robust_tiny.yaml --progress none`, one `--set` per entry of `sets`,
+/// then `extra` arguments.
+pub fn finetune_tiny(sets: &[String], extra: &[&str]) -> std::process::Output {
+    let mut c = bin();
+    c.args([
+        "finetune",
+        "--config",
+        "configs/robust_tiny.yaml",
+        "--progress",
+        "none",
+    ]);
+    for s in sets {
+        c.args(["--set", s]);
+    }
+    c.args(extra).output().unwrap()
+}
+
+/// `export --checkpoint RUN/checkpoints/last --out OUT`, then `extra` arguments.
+pub fn export_last(run: &Path, out: &Path, extra: &[&str]) -> std::process::Output {
+    bin()
+        .args(["export", "--checkpoint"])
+        .arg(run.join("checkpoints/last"))
+        .arg("--out")
+        .arg(out)
+        .args(extra)
+        .output()
+        .unwrap()
+}
