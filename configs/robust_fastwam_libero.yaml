@@ -7,7 +7,8 @@ name: robust_fastwam_libero
 model:
   family: fastwam
   config: configs/fastwam_libero.yaml
-  checkpoint: checkpoints/fastwam_libero/step_final.pt
+  # the released FastWAM-LIBERO weights (huggingface.co/yuanty/fastwam, see docs/finetune.md)
+  checkpoint: checkpoints/fastwam_release/libero_uncond_2cam224.pt
   vae: checkpoints/Wan2.2-TI2V-5B/Wan2.2_VAE.pth
   dtype: bf16
   vae_config:

@@ -1,12 +1,17 @@
 # Robust-WAM on FastWAM-RoboTwin at real scale: 3 cameras (head + two wrists), so the paper's
 # K = T_f × C = 8 × 3 = 24 queries at τ_j = 4j (Δ = 4), DINOv3 ViT-B/16 targets (d_z = 768),
-# FastWAM's optimiser recipe. The RoboTwin model config (configs/fastwam_robotwin.yaml: 14-d
-# bimanual actions and state) belongs to the FastWAM family and is not shipped yet.
+# FastWAM's optimiser recipe. The model config is configs/fastwam_robotwin.yaml (the reference's
+# RoboTwin recipe: 14-d bimanual actions and state, 33 frames at action_video_freq_ratio 4).
+# Not the reference's data side yet: the data pipeline concatenates the cameras side by side
+# at image_size each (here 3 × 224×224 → 224×672) and min/max-normalises; the reference lays
+# them out as cam_high 256×320 above the two wrists 128×160 (384×320) and uses z-score
+# normalisation, so a reference RoboTwin checkpoint sees a different image layout here.
 name: robust_fastwam_robotwin
 model:
   family: fastwam
   config: configs/fastwam_robotwin.yaml
-  checkpoint: checkpoints/fastwam_robotwin/step_final.pt
+  # the released FastWAM-RoboTwin weights (huggingface.co/yuanty/fastwam)
+  checkpoint: checkpoints/fastwam_release/robotwin_uncond_3cam_384.pt
   vae: checkpoints/Wan2.2-TI2V-5B/Wan2.2_VAE.pth
   dtype: bf16
   vae_config:

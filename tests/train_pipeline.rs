@@ -122,3 +122,135 @@ fn tiny_pipeline_builds_batches_and_trains() {
         .unwrap()
         .contains("kind: stand_in"));
 }
+
+/// Targets stored every 2nd frame (`extract-targets --frame-stride 2`): a run with queries
+/// starts its windows only at stored frames, so every target frame t + j·Δ has a stored row
+/// (before, a window at an odd frame stopped the run with "no stored target for frame"); a
+/// target past the episode's end takes the episode's last stored frame. Then a few steps train.
+#[test]
+fn strided_targets_train_on_the_windows_that_have_them() {
+    use robust_wam::commands::extract_targets::{run, ComputeDtype, ExtractTargetsArgs};
+    use robust_wam::robust::RobustParams;
+    use robust_wam::targets::{StorageDtype, Targets};
+    let tmp = tempfile::tempdir().unwrap();
+    let tg = tmp.path().join("targets");
+    run(ExtractTargetsArgs {
+        dataset: root().join("tests/fixtures/datasets/mw-v30-image"),
+        teacher: root()
+            .join("tests/fixtures/dinov3/tiny_a")
+            .display()
+            .to_string(),
+        cameras: vec![],
+        out: tg.clone(),
+        batch_size: 8,
+        device: "cpu".into(),
+        dtype: ComputeDtype::F32,
+        storage_dtype: StorageDtype::F32,
+        frame_stride: 2,
+        prefetch: 2,
+        progress: ProgressMode::None,
+    })
+    .unwrap();
+    let cfg = FinetuneConfig::load(&root().join("configs/robust_tiny.yaml"), &[]).unwrap();
+    assert_eq!(cfg.robust.frame_stride, 2);
+    let mcfg = FastWamConfig::from_yaml_file(&root().join(&cfg.model.config)).unwrap();
+    let model = FastWam::random(&mcfg, 0, &Device::Cpu, candle_core::DType::F32).unwrap();
+    let ds = LeRobotDataset::open(&root().join(&cfg.data.dataset)).unwrap();
+    let lens: Vec<(usize, usize)> = ds.episodes().iter().map(|e| (e.index, e.length)).collect();
+    let targets = Targets::open(&tg, false).unwrap();
+    // the config check passes: Δ = 2 is a multiple of the stored stride 2
+    let facts = robust_wam::train::config::DataFacts::gather(
+        &ds,
+        Some(&targets),
+        mcfg.facts(cfg.data.action_video_freq_ratio),
+    )
+    .unwrap();
+    cfg.validate_against(&facts).unwrap();
+    let spec = SourceSpec {
+        batch_size: 2,
+        horizon: model.action_horizon(),
+        ratio: cfg.data.action_video_freq_ratio,
+        video_cameras: cfg.data.video_cameras.clone(),
+        image_size: cfg.data.image_size,
+        action_key: cfg.data.action_key.clone(),
+        state_key: cfg.data.state_key.clone(),
+        text: TextSpec::StandIn {
+            context_len: 8,
+            dim: mcfg.video_dit_config.text_dim,
+        },
+        delta_action_dims: vec![],
+        seed: 3,
+    };
+    let mut src = LeRobotSource::new(
+        ds,
+        Some(targets),
+        cfg.robust.clone(),
+        tiny_vae(),
+        spec,
+        Device::Cpu,
+    )
+    .unwrap();
+    let want: usize = lens.iter().map(|(_, l)| l.div_ceil(2)).sum();
+    assert_eq!(src.num_windows(), want);
+    assert!(want < 552);
+    for n in 0..want as u64 {
+        let (_, t) = src.window(n);
+        assert_eq!(
+            t % 2,
+            0,
+            "window {n} starts at frame {t}, which has no stored target"
+        );
+    }
+    // a window at the end of an episode whose last frame (len − 1) is not stored
+    let (ep, len) = *lens
+        .iter()
+        .find(|(_, l)| l % 2 == 0)
+        .expect("an even-length episode");
+    let t = len - 2; // stored; t + j·Δ ≥ len for every j ≥ 1
+    let (_, z) = src.batch_of(&[(ep, t)]).unwrap();
+    let z = z.unwrap(); // [1, K, d_z]
+    let e = Targets::open(&tg, false)
+        .unwrap()
+        .episode(ep, &Device::Cpu)
+        .unwrap();
+    let last_stored = e.frame_index.iter().position(|&f| f == len - 2).unwrap();
+    let c = cfg.robust.num_cameras();
+    for k in 0..cfg.robust.num_queries() {
+        let got: Vec<f32> = z.get(0).unwrap().get(k).unwrap().to_vec1().unwrap();
+        let want: Vec<f32> = e
+            .targets
+            .get(last_stored)
+            .unwrap()
+            .get(k % c)
+            .unwrap()
+            .to_vec1()
+            .unwrap();
+        assert_eq!(got, want, "query {k}");
+    }
+    // and the method trains on them
+    let params = RobustParams::init(&cfg.robust, model.action_width(), 0, &Device::Cpu).unwrap();
+    let (run, _) = RunDir::open(&tmp.path().join("run"), RunMode::Fresh).unwrap();
+    run.write_config(&cfg.to_yaml()).unwrap();
+    let lc = LoopConfig {
+        steps: 3,
+        grad_accum: 1,
+        seed: 3,
+        log_every: 1,
+        save_every: 3,
+        stop_after: None,
+        progress: ProgressMode::None,
+    };
+    let mut t = Trainer::new(
+        &model,
+        cfg.robust.clone(),
+        Some(params),
+        cfg.optim.clone(),
+        lc,
+        run,
+        None,
+    )
+    .unwrap();
+    let m = t.fit(&mut src).unwrap();
+    assert_eq!(m.len(), 3);
+    assert!(m.iter().all(|m| m.loss.is_finite()));
+}

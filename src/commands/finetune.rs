@@ -52,6 +52,13 @@ pub struct FinetuneArgs {
 pub fn run(args: FinetuneArgs) -> anyhow::Result<()> {
     let cfg = FinetuneConfig::load(&args.config, &args.set)?;
     cfg.validate()?;
+    let mtext = std::fs::read_to_string(&cfg.model.config)
+        .with_context(|| format!("model.config {}", cfg.model.config.display()))?;
+    let mcfg = FastWamConfig::from_yaml_str(&mtext)
+        .with_context(|| format!("model.config {}", cfg.model.config.display()))?;
+    // Δ, T_f and the horizon against the model's frame layout, before the device or any data
+    let mfacts = mcfg.facts(cfg.data.action_video_freq_ratio);
+    cfg.validate_model(&mfacts)?;
     let progress = match args.progress.as_str() {
         "auto" => ProgressMode::Auto,
         "bar" => ProgressMode::Bar,
@@ -65,10 +72,6 @@ pub fn run(args: FinetuneArgs) -> anyhow::Result<()> {
     } else {
         DType::F32
     };
-    let mtext = std::fs::read_to_string(&cfg.model.config)
-        .with_context(|| format!("model.config {}", cfg.model.config.display()))?;
-    let mcfg: FastWamConfig = serde_yaml::from_str(&mtext)
-        .with_context(|| format!("model.config {}", cfg.model.config.display()))?;
     let ds = LeRobotDataset::open(&cfg.data.dataset)
         .with_context(|| format!("data.dataset {}", cfg.data.dataset.display()))?;
     let targets = if cfg.robust.num_queries() > 0 {
@@ -79,13 +82,7 @@ pub fn run(args: FinetuneArgs) -> anyhow::Result<()> {
     } else {
         None
     };
-    let facts = DataFacts::gather(
-        &ds,
-        targets.as_ref(),
-        mcfg.action_dit_config.action_dim,
-        mcfg.proprio_dim,
-        mcfg.action_horizon,
-    )?;
+    let facts = DataFacts::gather(&ds, targets.as_ref(), mfacts)?;
     cfg.validate_against(&facts)?;
     let mode = if args.resume {
         RunMode::Resume
@@ -120,6 +117,14 @@ pub fn run(args: FinetuneArgs) -> anyhow::Result<()> {
     };
     let text = spec.text.clone();
     let mut inner = LeRobotSource::new(ds, targets, cfg.robust.clone(), vae, spec, device)?;
+    if cfg.robust.num_queries() > 0 && facts.target_stride > 1 {
+        eprintln!(
+            "targets stored every {s} frames (extract-targets --frame-stride {s}): windows start \
+             at stored frames only, {} windows per epoch (--frame-stride 1 gives every frame)",
+            inner.num_windows(),
+            s = facts.target_stride
+        );
+    }
     // what inference needs: the statistics, cameras, text source and VAE (copied by export)
     let pspec = policy_spec(
         &cfg,

@@ -9,6 +9,7 @@ use serde::{Deserialize, Serialize};
 
 use super::optim::OptimConfig;
 use crate::robust::RobustConfig;
+use crate::wam::ModelFacts;
 
 /// Errors of config loading and validation; each names the key.
 #[derive(Debug, thiserror::Error)]
@@ -249,23 +250,17 @@ pub struct DataFacts {
     pub target_dim: usize,
     /// Frame stride of the stored targets.
     pub target_stride: usize,
-    /// The model's action dimension.
-    pub model_action_dim: usize,
-    /// The model's proprio dimension.
-    pub model_proprio_dim: usize,
-    /// The model's action horizon L.
-    pub model_horizon: usize,
+    /// The model's widths, horizon and video frame layout.
+    pub model: ModelFacts,
 }
 
 impl DataFacts {
     /// Gather the facts from an opened dataset, an opened targets directory (None for the
-    /// baseline) and the model's widths. Computes the dataset fingerprint (reads `meta/`).
+    /// baseline) and the model's facts. Computes the dataset fingerprint (reads `meta/`).
     pub fn gather(
         dataset: &crate::data::LeRobotDataset,
         targets: Option<&crate::targets::Targets>,
-        model_action_dim: usize,
-        model_proprio_dim: usize,
-        model_horizon: usize,
+        model: ModelFacts,
     ) -> Result<Self, ConfigError> {
         let fingerprint = dataset
             .fingerprint()
@@ -295,9 +290,7 @@ impl DataFacts {
             target_fingerprint,
             target_dim,
             target_stride,
-            model_action_dim,
-            model_proprio_dim,
-            model_horizon,
+            model,
         })
     }
 }
@@ -430,14 +423,110 @@ impl FinetuneConfig {
         if d.action_video_freq_ratio == 0 {
             return Err(invalid("data.action_video_freq_ratio", "must be ≥ 1"));
         }
+        let r = &self.robust;
+        if r.num_queries() > 0 {
+            // K = T_f × C: one query per future frame of every camera the video stream sees
+            let missing: Vec<&String> = d
+                .video_cameras
+                .iter()
+                .filter(|c| !r.cameras.contains(c))
+                .collect();
+            let extra: Vec<&String> = r
+                .cameras
+                .iter()
+                .filter(|c| !d.video_cameras.contains(c))
+                .collect();
+            if !missing.is_empty() || !extra.is_empty() {
+                return Err(invalid(
+                    "robust.cameras",
+                    format!(
+                        "{:?} but data.video_cameras is {:?} ({}); the queries' targets are \
+                         the future frames of the cameras the video stream sees (K = T_f × C \
+                         over all of them); set robust.cameras: {:?}",
+                        r.cameras,
+                        d.video_cameras,
+                        if extra.is_empty() {
+                            format!("no queries for {missing:?}")
+                        } else {
+                            format!("{extra:?} not in the video stream")
+                        },
+                        d.video_cameras
+                    ),
+                ));
+            }
+        }
         Ok(())
     }
 
-    /// Cross-checks with the dataset, the targets and the model: the queries' cameras are in
-    /// the dataset and in the targets (K = T_f × C targets per sample), the targets were
-    /// extracted from this dataset, d_z is the teacher's width, Δ is a multiple of the targets'
-    /// stride, the action/proprio columns exist with the model's widths.
+    /// Checks against the model's facts alone (no dataset needed): the horizon is a whole
+    /// number of video frames, and the queries' future frames `t + j·Δ` (j = 1..T_f) are video
+    /// frames of the clip the model predicts: Δ is a multiple of the video frame stride and
+    /// `T_f·Δ ≤ L`.
+    pub fn validate_model(&self, m: &ModelFacts) -> Result<(), ConfigError> {
+        let ratio = self.data.action_video_freq_ratio;
+        if m.video_frame_stride == 0 || !m.horizon.is_multiple_of(m.video_frame_stride) {
+            return Err(invalid(
+                "data.action_video_freq_ratio",
+                format!(
+                    "{ratio}: the action horizon L = {} (the model config's) is not a multiple \
+                     of the video frame stride {}; set data.action_video_freq_ratio to a \
+                     divisor of {}",
+                    m.horizon, m.video_frame_stride, m.horizon
+                ),
+            ));
+        }
+        let r = &self.robust;
+        if r.num_queries() == 0 {
+            return Ok(());
+        }
+        let (s, l, nf) = (m.video_frame_stride, m.horizon, m.future_video_frames());
+        if !r.frame_stride.is_multiple_of(s) {
+            return Err(invalid(
+                "robust.frame_stride",
+                format!(
+                    "Δ = {} action steps, but the model's video stream has a frame every {s} \
+                     action steps (data.action_video_freq_ratio: {ratio}), so frame t + Δ is \
+                     not a frame the model predicts; set robust.frame_stride: {s} (or a \
+                     multiple of {s})",
+                    r.frame_stride
+                ),
+            ));
+        }
+        if r.t_f * r.frame_stride > l {
+            let fit = l / r.frame_stride;
+            let mut fixes = vec![];
+            if fit >= 1 {
+                fixes.push(format!("robust.t_f: {fit} (≤ L / Δ)"));
+            }
+            if r.frame_stride > s && r.t_f <= nf {
+                fixes.push(format!("robust.frame_stride: {s}"));
+            }
+            if fixes.is_empty() {
+                fixes.push(format!("robust.t_f: {nf} and robust.frame_stride: {s}"));
+            }
+            return Err(invalid(
+                "robust.t_f",
+                format!(
+                    "T_f = {} future frames at Δ = {} reach action step {}, past the clip's L = \
+                     {l} (the model predicts {nf} future video frames, one every {s} action \
+                     steps); set {}",
+                    r.t_f,
+                    r.frame_stride,
+                    r.t_f * r.frame_stride,
+                    fixes.join(" or ")
+                ),
+            ));
+        }
+        Ok(())
+    }
+
+    /// Cross-checks with the dataset, the targets and the model: [`Self::validate_model`], the
+    /// queries' cameras are in the dataset and in the targets (K = T_f × C targets per
+    /// sample), the targets were extracted from this dataset, d_z is the teacher's width, Δ is
+    /// a multiple of the targets' stride, the action/proprio columns exist with the model's
+    /// widths.
     pub fn validate_against(&self, f: &DataFacts) -> Result<(), ConfigError> {
+        self.validate_model(&f.model)?;
         let r = &self.robust;
         for c in r.cameras.iter().chain(&self.data.video_cameras) {
             if !f.dataset_cameras.contains(c) {
@@ -496,9 +585,11 @@ impl FinetuneConfig {
                 return Err(invalid(
                     "robust.frame_stride",
                     format!(
-                        "Δ = {} is not a multiple of the targets' frame stride {}; frames \
-                         t + j·Δ would have no stored target",
-                        r.frame_stride, f.target_stride
+                        "Δ = {} is not a multiple of the targets' frame stride {} (extract-targets \
+                         --frame-stride {}); frames t + j·Δ would have no stored target; set \
+                         robust.frame_stride to a multiple of {} or re-run extract-targets with \
+                         --frame-stride 1",
+                        r.frame_stride, f.target_stride, f.target_stride, f.target_stride
                     ),
                 ));
             }
@@ -523,28 +614,16 @@ impl FinetuneConfig {
         };
         col(
             &self.data.action_key,
-            f.model_action_dim,
+            f.model.action_dim,
             "data.action_key",
             "action_dim",
         )?;
         col(
             &self.data.state_key,
-            f.model_proprio_dim,
+            f.model.proprio_dim,
             "data.state_key",
             "proprio_dim",
         )?;
-        if !f
-            .model_horizon
-            .is_multiple_of(self.data.action_video_freq_ratio)
-        {
-            return Err(invalid(
-                "data.action_video_freq_ratio",
-                format!(
-                    "the action horizon L = {} is not a multiple of {}",
-                    f.model_horizon, self.data.action_video_freq_ratio
-                ),
-            ));
-        }
         Ok(())
     }
 }
@@ -574,9 +653,16 @@ mod tests {
             target_fingerprint: "abc".into(),
             target_dim: 64,
             target_stride: 1,
-            model_action_dim: 4,
-            model_proprio_dim: 18,
-            model_horizon: 8,
+            model: tiny_model(),
+        }
+    }
+
+    fn tiny_model() -> ModelFacts {
+        ModelFacts {
+            action_dim: 4,
+            proprio_dim: 18,
+            horizon: 8,
+            video_frame_stride: 1,
         }
     }
 
@@ -615,7 +701,7 @@ mod tests {
         let root =
             Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/datasets/mw-v30-image");
         let ds = crate::data::LeRobotDataset::open(&root).unwrap();
-        let f = DataFacts::gather(&ds, None, 4, 18, 8).unwrap();
+        let f = DataFacts::gather(&ds, None, tiny_model()).unwrap();
         assert_eq!(f.dataset_cameras, facts().dataset_cameras);
         assert!(f.columns.contains(&("action".to_string(), 4)));
         assert!(f.columns.contains(&("observation.state".to_string(), 18)));
@@ -639,6 +725,115 @@ mod tests {
             .unwrap_err()
             .to_string();
         assert!(e.contains("not in the dataset"), "{e}");
+    }
+
+    /// The recipe is tied to the model's frame layout: Δ on the video frame stride, T_f·Δ ≤ L,
+    /// the queries' cameras = the video stream's; each error names both values and the fix.
+    #[test]
+    fn recipe_is_checked_against_the_frame_layout() {
+        let libero = include_str!("../../configs/robust_fastwam_libero.yaml");
+        let cfg = |over: &[&str]| {
+            let o: Vec<String> = over.iter().map(|s| s.to_string()).collect();
+            FinetuneConfig::from_yaml(libero, &o, "libero.yaml").unwrap()
+        };
+        // FastWAM LIBERO: a video frame every r = 4 action steps, L = 32 → 8 future frames
+        let m = ModelFacts {
+            action_dim: 7,
+            proprio_dim: 8,
+            horizon: 32,
+            video_frame_stride: 4,
+        };
+        assert_eq!(m.future_video_frames(), 8);
+        let c = cfg(&[]);
+        c.validate().unwrap();
+        c.validate_model(&m).unwrap();
+        // T_f = 4 at Δ = 8 (every other video frame) is consistent too
+        cfg(&["robust.t_f=4", "robust.frame_stride=8"])
+            .validate_model(&m)
+            .unwrap();
+        let e = cfg(&["robust.frame_stride=2", "robust.t_f=4"])
+            .validate_model(&m)
+            .unwrap_err()
+            .to_string();
+        assert!(
+            e.contains("robust.frame_stride")
+                && e.contains("Δ = 2")
+                && e.contains("every 4 action steps")
+                && e.contains("set robust.frame_stride: 4"),
+            "{e}"
+        );
+        let e = cfg(&["robust.t_f=9"])
+            .validate_model(&m)
+            .unwrap_err()
+            .to_string();
+        assert!(
+            e.contains("robust.t_f")
+                && e.contains("T_f = 9")
+                && e.contains("L = 32")
+                && e.contains("8 future video frames")
+                && e.contains("set robust.t_f: 8"),
+            "{e}"
+        );
+        let e = cfg(&["robust.frame_stride=8"])
+            .validate_model(&m)
+            .unwrap_err()
+            .to_string();
+        assert!(
+            e.contains("set robust.t_f: 4") && e.contains("or robust.frame_stride: 4"),
+            "{e}"
+        );
+        let e = cfg(&["robust.frame_stride=40"])
+            .validate_model(&m)
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("set robust.frame_stride: 4"), "{e}");
+        // the baseline has no queries: Δ and T_f do not matter
+        cfg(&["robust.ablation=baseline", "robust.frame_stride=3"])
+            .validate_model(&m)
+            .unwrap();
+        // L must be a whole number of video frames
+        let e = cfg(&[])
+            .validate_model(&ModelFacts { horizon: 30, ..m })
+            .unwrap_err()
+            .to_string();
+        assert!(
+            e.contains("data.action_video_freq_ratio") && e.contains("L = 30"),
+            "{e}"
+        );
+        // the queries' cameras are the video stream's
+        let e = cfg(&["robust.cameras=[observation.images.image]"])
+            .validate()
+            .unwrap_err()
+            .to_string();
+        assert!(
+            e.contains("robust.cameras")
+                && e.contains("no queries for [\"observation.images.wrist_image\"]")
+                && e.contains(
+                    "set robust.cameras: [\"observation.images.image\", \"observation.images.wrist_image\"]"
+                ),
+            "{e}"
+        );
+        let e = cfg(&["data.video_cameras=[observation.images.image]"])
+            .validate()
+            .unwrap_err()
+            .to_string();
+        assert!(
+            e.contains("robust.cameras") && e.contains("not in the video stream"),
+            "{e}"
+        );
+        // the same set in another order is fine (the query order is robust.cameras')
+        cfg(&["robust.cameras=[observation.images.wrist_image, observation.images.image]"])
+            .validate()
+            .unwrap();
+        // and validate_against runs the model checks too
+        let mut f = facts();
+        f.model.video_frame_stride = 4;
+        let e = tiny(&[])
+            .unwrap()
+            .validate_against(&f)
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("robust.frame_stride"), "{e}");
     }
 
     #[test]
@@ -694,7 +889,7 @@ mod tests {
         let e = c.validate_against(&f).unwrap_err().to_string();
         assert!(e.contains("robust.frame_stride"), "{e}");
         let mut f = facts();
-        f.model_action_dim = 7;
+        f.model.action_dim = 7;
         let e = c.validate_against(&f).unwrap_err().to_string();
         assert!(
             e.contains("data.action_key") && e.contains("width 4"),

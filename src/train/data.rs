@@ -20,6 +20,13 @@
 //!   deterministic stand-in per task string (`kind: stand_in`, NOT umT5);
 //! - targets: `z*_{j,c}` = the stored target of frame `min(t + offset_j, len − 1)` of camera c
 //!   (offset_j = j·Δ, or 0 for the current-frame ablation), the same clamp as the frames.
+//!
+//! Targets stored every `s`-th frame (`extract-targets --frame-stride s`, rows `0, s, 2s, …`):
+//! a run with queries then starts windows only at stored frames (`t = 0, s, 2s, …`; the config
+//! check makes Δ a multiple of `s`), so every `t + j·Δ` inside the episode has its own stored
+//! target; a target frame clamped to the episode's last frame `len − 1` takes the last
+//! *stored* frame `⌊(len − 1)/s⌋·s` (at most `s − 1` frames earlier; exact when `s = 1`). The
+//! run then sees `≈ 1/s` of the windows per epoch; the baseline (no targets) sees them all.
 
 use std::collections::HashMap;
 
@@ -102,6 +109,11 @@ impl LeRobotSource {
         let mut all_s = vec![];
         let (mut ad, mut sd) = (0, 0);
         let mut windows = vec![];
+        // with queries, windows start at frames whose targets are stored (module docs)
+        let start_stride = match &targets {
+            Some(t) if robust.num_queries() > 0 => t.manifest().provenance.frame_stride.max(1),
+            _ => 1,
+        };
         for ep in ds.episodes().to_vec() {
             let (a, d) = ds
                 .column_f32(ep.index, &spec.action_key)
@@ -112,7 +124,7 @@ impl LeRobotSource {
             all_a.extend_from_slice(&a);
             all_s.extend_from_slice(&s);
             columns.insert(ep.index, (a, s));
-            windows.extend((0..ep.length).map(|t| (ep.index, t)));
+            windows.extend((0..ep.length).step_by(start_stride).map(|t| (ep.index, t)));
         }
         if windows.is_empty() {
             return Err(data_err("the dataset has no frames"));
@@ -150,6 +162,12 @@ impl LeRobotSource {
     /// The proprio statistics.
     pub fn state_stats(&self) -> &MinMax {
         &self.state_stats
+    }
+
+    /// The number of windows (samples per epoch): every frame of every episode, or every
+    /// `s`-th with targets stored at frame stride `s`.
+    pub fn num_windows(&self) -> usize {
+        self.windows.len()
     }
 
     /// The window of global sample `n`.
@@ -190,10 +208,12 @@ impl LeRobotSource {
             slot.insert(tg.episode(ep, &Device::Cpu).map_err(data_err)?);
         }
         let cams = &tg.manifest().provenance.cameras;
+        let stride = tg.manifest().provenance.frame_stride.max(1);
         let e = &self.target_cache[&ep];
         let mut rows = vec![];
         for off in self.robust.target_offsets() {
-            let frame = (t + off).min(len - 1);
+            // past the episode: its last stored frame (module docs)
+            let frame = (t + off).min(len - 1) / stride * stride;
             let r = e
                 .frame_index
                 .iter()

@@ -62,6 +62,30 @@ pub enum WamError {
 /// Result with [`WamError`].
 pub type Result<T> = std::result::Result<T, WamError>;
 
+/// What a run's config must agree with in a family's model config, known before any weights
+/// load: the widths, the horizon, and where the family's video stream has frames in a training
+/// clip. A family fills it from its own config (FastWAM: `FastWamConfig::facts`).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct ModelFacts {
+    /// Action dimension `a`.
+    pub action_dim: usize,
+    /// Proprio dimension.
+    pub proprio_dim: usize,
+    /// Action horizon `L` (action steps per training clip).
+    pub horizon: usize,
+    /// Action steps between two video frames of a training clip: the clip starting at dataset
+    /// frame `t` has video frames `t + n·video_frame_stride`, `n = 0..=L / video_frame_stride`
+    /// (frame 0 is the conditioning frame, the others are the future frames the model predicts).
+    pub video_frame_stride: usize,
+}
+
+impl ModelFacts {
+    /// The number of future video frames a training clip holds (`L / video_frame_stride`).
+    pub fn future_video_frames(&self) -> usize {
+        self.horizon / self.video_frame_stride.max(1)
+    }
+}
+
 /// Extra tokens placed in the action stream (e.g. Robust-WAM's query tokens). They are prepended
 /// to the action tokens after the family's action encoder, take the action stream's rows and
 /// columns in every attention mask, its time modulation and weights, and come back as

@@ -347,6 +347,20 @@ impl FastWamConfig {
         Ok(())
     }
 
+    /// The facts a finetune config is checked against ([`crate::wam::ModelFacts`]). FastWAM's
+    /// clip (shared/fastwam/ARCHITECTURE.md §11): the pixel frames are every
+    /// `action_video_freq_ratio`-th action step, `t, t + r, …, t + L` (LIBERO: r = 4, L = 32 → 9
+    /// frames → 3 latent frames), so the video frame stride in action steps is `r` and the clip
+    /// holds `L / r` future frames.
+    pub fn facts(&self, action_video_freq_ratio: usize) -> crate::wam::ModelFacts {
+        crate::wam::ModelFacts {
+            action_dim: self.action_dit_config.action_dim,
+            proprio_dim: self.proprio_dim,
+            horizon: self.action_horizon,
+            video_frame_stride: action_video_freq_ratio,
+        }
+    }
+
     /// Attention width A = nh·dh.
     pub fn attn_dim(&self) -> usize {
         self.video_dit_config.num_heads * self.video_dit_config.attn_head_dim

@@ -1,0 +1,146 @@
+//! Every config under `configs/` loads and validates: model configs (`video_dit_config` at the
+//! top) through `FastWamConfig`'s checks; finetune configs (`robust:`) through
+//! `FinetuneConfig::validate`, their model config (which must exist) and
+//! `FinetuneConfig::validate_model` against it (Δ, T_f and L against the model's video frame
+//! layout), and — when the dataset (and targets) named in them are on this machine — the
+//! dataset cross-checks. Paths to checkpoints, VAEs, datasets and targets that are not here are
+//! skipped explicitly (printed), never silently.
+
+use std::path::{Path, PathBuf};
+
+use robust_wam::data::LeRobotDataset;
+use robust_wam::robust::Ablation;
+use robust_wam::targets::Targets;
+use robust_wam::train::config::{DataFacts, FinetuneConfig};
+use robust_wam::wam::fastwam::config::FastWamConfig;
+
+fn root() -> &'static Path {
+    Path::new(env!("CARGO_MANIFEST_DIR"))
+}
+
+fn configs() -> Vec<PathBuf> {
+    let mut v: Vec<PathBuf> = std::fs::read_dir(root().join("configs"))
+        .unwrap()
+        .map(|e| e.unwrap().path())
+        .filter(|p| p.extension().is_some_and(|e| e == "yaml" || e == "yml"))
+        .collect();
+    v.sort();
+    v
+}
+
+/// Check one finetune config; returns what was skipped because it is not on this machine.
+fn check_finetune(path: &Path) -> Result<Vec<String>, String> {
+    let mut skipped = vec![];
+    let cfg = FinetuneConfig::load(path, &[]).map_err(|e| e.to_string())?;
+    cfg.validate().map_err(|e| e.to_string())?;
+    let mpath = root().join(&cfg.model.config);
+    let mcfg = FastWamConfig::from_yaml_file(&mpath)
+        .map_err(|e| format!("model.config {}: {e}", cfg.model.config.display()))?;
+    let mfacts = mcfg.facts(cfg.data.action_video_freq_ratio);
+    cfg.validate_model(&mfacts).map_err(|e| e.to_string())?;
+    if cfg.model.vae_config.is_none() {
+        return Err("model.vae_config is missing (the VAE architecture)".into());
+    }
+    if let Some(p) = &cfg.model.checkpoint {
+        if !root().join(p).exists() {
+            skipped.push(format!("model.checkpoint {}", p.display()));
+        }
+    }
+    if let Some(v) = &cfg.model.vae {
+        if !root().join(v).exists() {
+            skipped.push(format!("model.vae {}", v.display()));
+        }
+    } else {
+        return Err("model.vae is missing".into());
+    }
+    let ds_path = root().join(&cfg.data.dataset);
+    if !ds_path.exists() {
+        skipped.push(format!("data.dataset {}", cfg.data.dataset.display()));
+        return Ok(skipped);
+    }
+    let ds = LeRobotDataset::open(&ds_path).map_err(|e| e.to_string())?;
+    let tg_path = root().join(&cfg.data.targets);
+    let targets = if cfg.robust.num_queries() > 0 && tg_path.join("manifest.json").exists() {
+        Some(Targets::open(&tg_path, false).map_err(|e| e.to_string())?)
+    } else {
+        None
+    };
+    let facts = DataFacts::gather(&ds, targets.as_ref(), mfacts).map_err(|e| e.to_string())?;
+    if targets.is_some() || cfg.robust.num_queries() == 0 {
+        cfg.validate_against(&facts).map_err(|e| e.to_string())?;
+    } else {
+        // the dataset half (cameras, columns, widths) without the targets' facts
+        skipped.push(format!("data.targets {}", cfg.data.targets.display()));
+        let mut base = cfg.clone();
+        base.robust.ablation = Ablation::Baseline;
+        base.validate_against(&facts).map_err(|e| e.to_string())?;
+    }
+    Ok(skipped)
+}
+
+#[test]
+fn every_config_loads_and_validates() {
+    let all = configs();
+    assert!(all.len() >= 8, "{all:?}");
+    let mut failures = vec![];
+    let (mut models, mut finetunes) = (0, 0);
+    for p in &all {
+        let name = p.file_name().unwrap().to_string_lossy().to_string();
+        let text = std::fs::read_to_string(p).unwrap();
+        let v: serde_yaml::Value = match serde_yaml::from_str(&text) {
+            Ok(v) => v,
+            Err(e) => {
+                failures.push(format!("{name}: {e}"));
+                continue;
+            }
+        };
+        if v.get("video_dit_config").is_some() {
+            models += 1;
+            if let Err(e) = FastWamConfig::from_yaml_file(p) {
+                failures.push(format!("{name}: {e}"));
+            }
+        } else if v.get("robust").is_some() {
+            finetunes += 1;
+            match check_finetune(p) {
+                Ok(skipped) => {
+                    for s in skipped {
+                        eprintln!("{name}: skipped {s} (not on this machine)");
+                    }
+                }
+                Err(e) => failures.push(format!("{name}: {e}")),
+            }
+        } else {
+            failures.push(format!(
+                "{name}: neither a model config (video_dit_config) nor a finetune config (robust)"
+            ));
+        }
+    }
+    assert!(failures.is_empty(), "{}", failures.join("\n"));
+    assert!(models >= 4 && finetunes >= 4, "{models} {finetunes}");
+}
+
+/// The real-scale model configs have the reference's widths: the LIBERO and RoboTwin recipes
+/// differ only in the action/proprio widths (7/8 vs 14/14), the 2-layer one only in depth and
+/// checkpointing (and the fixture dataset's 4/18).
+#[test]
+fn real_scale_model_configs_match_the_reference() {
+    let load = |n: &str| FastWamConfig::from_yaml_file(&root().join("configs").join(n)).unwrap();
+    let libero = load("fastwam_libero.yaml");
+    let robotwin = load("fastwam_robotwin.yaml");
+    let two = load("fastwam_libero_2layer.yaml");
+    for (c, a, p) in [(&libero, 7, 8), (&robotwin, 14, 14), (&two, 4, 18)] {
+        assert_eq!(c.video_dit_config.hidden_dim, 3072);
+        assert_eq!(c.video_dit_config.ffn_dim, 14336);
+        assert_eq!(c.video_dit_config.text_dim, 4096);
+        assert_eq!(c.action_dit_config.hidden_dim, 1024);
+        assert_eq!(c.attn_dim(), 3072);
+        assert_eq!(c.action_horizon, 32);
+        assert_eq!(c.action_dit_config.action_dim, a);
+        assert_eq!(c.proprio_dim, p);
+        assert_eq!(c.facts(4).future_video_frames(), 8);
+    }
+    assert_eq!(libero.video_dit_config.num_layers, 30);
+    assert_eq!(robotwin.video_dit_config.num_layers, 30);
+    assert_eq!(two.video_dit_config.num_layers, 2);
+    assert!(two.video_dit_config.use_gradient_checkpointing);
+}
