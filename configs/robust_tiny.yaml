@@ -4,6 +4,9 @@
 # Targets: `robust-wam extract-targets --dataset tests/fixtures/datasets/mw-v30-image
 #   --teacher tests/fixtures/dinov3/tiny_a --out runs/targets/mw-v30-image` (tiny DINOv3, d_z = 64).
 # K = T_f × C = 4 × 2 = 8 queries at τ = 2, 4, 6, 8 of the L = 8 action steps.
+# Consistent with the model's frame layout (checked at start, docs/finetune.md): with
+# action_video_freq_ratio 1 the clip's 8 future video frames are every action step, Δ = 2 is a
+# multiple of that stride and T_f·Δ = 8 = L, so the targets are every other predicted frame.
 name: robust_tiny
 model:
   family: fastwam
