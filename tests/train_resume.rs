@@ -87,8 +87,9 @@ fn run(
     let model = fx.model().unwrap();
     let mut rc = robust_cfg(&fx);
     rc.ablation = ablation;
-    let params = (rc.num_queries() > 0)
-        .then(|| RobustParams::init(&rc, model.action_width(), 5, model.device()).unwrap());
+    let params = (rc.num_queries() > 0).then(|| {
+        RobustParams::init(&rc, model.action_width(), 5, model.device(), DType::F32).unwrap()
+    });
     let (dir, resume) = RunDir::open(root, mode).unwrap();
     let mut t = Trainer::new(
         &model,
@@ -204,7 +205,8 @@ fn nan_stops_the_run_naming_step_and_components() {
     let fx = fixture();
     let model = fx.model().unwrap();
     let rc = robust_cfg(&fx);
-    let params = RobustParams::init(&rc, model.action_width(), 5, model.device()).unwrap();
+    let params =
+        RobustParams::init(&rc, model.action_width(), 5, model.device(), DType::F32).unwrap();
     let (dir, _) = RunDir::open(&tmp.path().join("nan"), RunMode::Fresh).unwrap();
     let mut t = Trainer::new(&model, rc, Some(params), optim(), loop_cfg(None), dir, None).unwrap();
     // micro-batch index 5 = step 3, micro 1

@@ -160,13 +160,8 @@ pub fn run(args: ExportArgs) -> anyhow::Result<()> {
         )
         .with_context(|| sp.display().to_string())?;
         let step = state.step as i64;
-        let m = FastWam::from_tensors(
-            &mcfg,
-            w,
-            "checkpoint",
-            &Device::Cpu,
-            candle_core::DType::F32,
-        )?;
+        let dt = crate::policy::weights_dtype(w.values());
+        let m = FastWam::from_tensors(&mcfg, w, "checkpoint", &Device::Cpu, dt)?;
         let pt = args.out.join("fastwam.pt");
         m.save_checkpoint(&pt, step)?;
         FastWam::load(&mcfg, &pt, &Device::Cpu, candle_core::DType::F32)
@@ -220,15 +215,12 @@ fn verify_actions(
 ) -> anyhow::Result<f64> {
     let dev = Device::Cpu;
     let policy = Policy::load(out, &dev).context("the export does not load as a policy")?;
-    let train_model = FastWam::from_tensors(mcfg, wam, "checkpoint", &dev, candle_core::DType::F32)
+    // the training-time model in its training dtype (bf16 for a bf16 run)
+    let dtype = crate::policy::weights_dtype(wam.values());
+    let train_model = FastWam::from_tensors(mcfg, wam, "checkpoint", &dev, dtype)
         .context("the checkpoint's WAM does not load strictly into the model")?;
     let extra = if cfg.robust.num_queries() > 0 {
-        let p = RobustParams::from_tensors(
-            all,
-            &cfg.robust,
-            train_model.action_width(),
-            candle_core::DType::F32,
-        )?;
+        let p = RobustParams::from_tensors(all, &cfg.robust, train_model.action_width(), dtype)?;
         Some(p.extra_tokens(&cfg.robust, train_model.action_horizon())?)
     } else {
         None

@@ -103,7 +103,15 @@ pub fn run(args: FinetuneArgs) -> anyhow::Result<()> {
     let (vae_path, vae_cfg) = vae_of(&cfg)?;
     let vae = load_vae(&vae_path, &vae_cfg, &device)?;
     let params = (cfg.robust.num_queries() > 0)
-        .then(|| RobustParams::init(&cfg.robust, model.action_width(), cfg.train.seed, &device))
+        .then(|| {
+            RobustParams::init(
+                &cfg.robust,
+                model.action_width(),
+                cfg.train.seed,
+                &device,
+                dtype,
+            )
+        })
         .transpose()?;
     run.write_config(&cfg.to_yaml())?;
     let spec = SourceSpec {

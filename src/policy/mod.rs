@@ -354,8 +354,26 @@ fn read_positions(path: &Path, k: usize) -> Result<Vec<Option<f64>>> {
         .collect()
 }
 
+/// The compute dtype of a set of weights: bf16 when every tensor is bf16 (an export of a
+/// `model.dtype: bf16` run, sampled in bf16 as it was trained), f32 otherwise.
+pub fn weights_dtype<'a>(tensors: impl IntoIterator<Item = &'a Tensor>) -> DType {
+    let mut any = false;
+    for t in tensors {
+        if t.dtype() != DType::BF16 {
+            return DType::F32;
+        }
+        any = true;
+    }
+    if any {
+        DType::BF16
+    } else {
+        DType::F32
+    }
+}
+
 impl Policy {
-    /// Load a policy directory written by `robust-wam export` (f32).
+    /// Load a policy directory written by `robust-wam export`, in the weights' dtype
+    /// ([`weights_dtype`]: bf16 for an export of a bf16 run, f32 otherwise).
     pub fn load(dir: &Path, device: &Device) -> Result<Self> {
         Self::load_with(dir, device, &PolicyOptions::default())
     }
@@ -368,13 +386,9 @@ impl Policy {
         let mut tensors: HashMap<String, Tensor> =
             candle_core::safetensors::load(&wp, device).map_err(|e| file_err(&wp, e))?;
         let queries = tensors.remove(KEY_QUERIES);
-        let model = FastWam::from_tensors(
-            &mcfg,
-            tensors,
-            &wp.display().to_string(),
-            device,
-            DType::F32,
-        )?;
+        let dtype = weights_dtype(tensors.values());
+        let model =
+            FastWam::from_tensors(&mcfg, tensors, &wp.display().to_string(), device, dtype)?;
         let extra = match queries {
             Some(q) => {
                 let (k, d) = q.dims2()?;
@@ -389,7 +403,7 @@ impl Policy {
                 }
                 let positions = read_positions(&dir.join(ROBUST_JSON), k)?;
                 Some(ExtraActionTokens {
-                    tokens: q.to_dtype(DType::F32)?.unsqueeze(0)?, // [1, K, d]
+                    tokens: q.to_dtype(model.dtype())?.unsqueeze(0)?, // [1, K, d]
                     positions,
                 })
             }

@@ -264,8 +264,16 @@ pub struct AlignOutput {
 impl RobustParams {
     /// Seeded initialisation from a `StdRng(seed)`, drawn in this order:
     /// queries `N(0, query_init_std²)` (Box–Muller on the RNG's uniforms), then the head as
-    /// PyTorch's `nn.Linear` default does: weight and bias `U(−1/√d, 1/√d)`.
-    pub fn init(cfg: &RobustConfig, d: usize, seed: u64, device: &Device) -> Result<Self> {
+    /// PyTorch's `nn.Linear` default does: weight and bias `U(−1/√d, 1/√d)`. The values are
+    /// drawn in f32 and stored in `dtype`, the model's compute dtype (rounded for bf16; the
+    /// optimiser keeps the f32 master).
+    pub fn init(
+        cfg: &RobustConfig,
+        d: usize,
+        seed: u64,
+        device: &Device,
+        dtype: DType,
+    ) -> Result<Self> {
         let k = cfg.num_queries();
         let mut rng = StdRng::seed_from_u64(seed);
         let std = cfg.query_init_std as f32;
@@ -277,10 +285,11 @@ impl RobustParams {
             .map(|_| rng.gen_range(-bound..bound))
             .collect();
         let b: Vec<f32> = (0..cfg.d_z).map(|_| rng.gen_range(-bound..bound)).collect();
+        let var = |t: Tensor| -> Result<Var> { Ok(Var::from_tensor(&t.to_dtype(dtype)?)?) };
         Ok(Self {
-            queries: Var::from_tensor(&Tensor::from_vec(q, (k, d), device)?)?,
-            head_weight: Var::from_tensor(&Tensor::from_vec(w, (cfg.d_z, d), device)?)?,
-            head_bias: Var::from_tensor(&Tensor::from_vec(b, cfg.d_z, device)?)?,
+            queries: var(Tensor::from_vec(q, (k, d), device)?)?,
+            head_weight: var(Tensor::from_vec(w, (cfg.d_z, d), device)?)?,
+            head_bias: var(Tensor::from_vec(b, cfg.d_z, device)?)?,
         })
     }
 
@@ -342,17 +351,25 @@ impl RobustParams {
         })
     }
 
-    /// g(h̄) and the alignment loss.
+    /// g(h̄) and the alignment loss. The head runs in the parameters' dtype (bf16 compute under
+    /// mixed precision, like an autocast `nn.Linear`); the cosine and the mean are reduced in f32
+    /// (at least), so `loss` and `cos` are f32 (f64 when the parameters are f64).
     ///
     /// # Shapes
     /// - `hidden`: `[B, K, d]` raw last-block query outputs
     /// - `targets`: `[B, K, d_z]` z*
     /// - returns loss `[]`, cos `[B, K]`, pred `[B, K, d_z]`
     pub fn align(&self, hidden: &Tensor, targets: &Tensor) -> candle_core::Result<AlignOutput> {
+        let w = self.head_weight.as_tensor();
         let pred = hidden
-            .broadcast_matmul(&self.head_weight.as_tensor().t()?)? // [B, K, d_z]
+            .to_dtype(w.dtype())?
+            .broadcast_matmul(&w.t()?)? // [B, K, d_z]
             .broadcast_add(self.head_bias.as_tensor())?;
-        let cos = cosine(&pred, targets)?; // [B, K]
+        let red = match w.dtype() {
+            DType::F64 => DType::F64,
+            _ => DType::F32,
+        };
+        let cos = cosine(&pred.to_dtype(red)?, &targets.to_dtype(red)?)?; // [B, K]
         let loss = (cos.ones_like()? - &cos)?.mean_all()?;
         Ok(AlignOutput { loss, cos, pred })
     }
@@ -612,9 +629,9 @@ mod tests {
     fn init_is_seeded_and_shaped() {
         let dev = Device::Cpu;
         let c = cfg(4, 2, 2);
-        let a = RobustParams::init(&c, 6, 7, &dev).unwrap();
-        let b = RobustParams::init(&c, 6, 7, &dev).unwrap();
-        let d = RobustParams::init(&c, 6, 8, &dev).unwrap();
+        let a = RobustParams::init(&c, 6, 7, &dev, DType::F32).unwrap();
+        let b = RobustParams::init(&c, 6, 7, &dev, DType::F32).unwrap();
+        let d = RobustParams::init(&c, 6, 8, &dev, DType::F32).unwrap();
         assert_eq!(a.queries.dims(), [8, 6]);
         assert_eq!(a.head_weight.dims(), [4, 6]);
         assert_eq!(a.head_bias.dims(), [4]);
@@ -638,7 +655,7 @@ mod tests {
     fn from_tensors_checks_shapes() {
         let dev = Device::Cpu;
         let c = cfg(4, 2, 2);
-        let p = RobustParams::init(&c, 6, 7, &dev).unwrap();
+        let p = RobustParams::init(&c, 6, 7, &dev, DType::F32).unwrap();
         let mut m: BTreeMap<String, Tensor> = p
             .named_vars()
             .into_iter()

@@ -13,8 +13,20 @@
 //! p ← p − (lr / (1 − β1^step)) · m / (√v / √(1 − β2^step) + ε)
 //! ```
 //!
-//! The state (step, m and v per named parameter) saves to and loads from safetensors exactly,
-//! so a resumed run takes bit-identical steps.
+//! Mixed precision (the reference's `mixed_precision: bf16` under DeepSpeed): a parameter held
+//! in a half dtype (bf16/f16, the *compute* weights the forward and backward run on) gets an f32
+//! *master* copy here; its gradient is cast to f32, scaled by the clip coefficient in f32, the
+//! update above runs on the f32 master with f32 moments, and the compute weights are then written
+//! from the master (rounded to the half dtype). f32 and f64 parameters are their own master, with
+//! moments in their dtype: such runs take exactly the steps they always did.
+//!
+//! With `optim.offload: host` the masters and moments live in host memory (the CPU) and the
+//! update runs there; only the half-precision compute weights and gradients stay on the device
+//! (ZeRO-Offload's split). The numbers are the same as without offload on the same device kind.
+//!
+//! The state (step, m and v per named parameter, and the f32 master of every half-precision
+//! parameter) saves to and loads from safetensors exactly, so a resumed run takes bit-identical
+//! steps.
 
 use std::collections::{BTreeMap, HashMap};
 use std::path::Path;
@@ -72,6 +84,17 @@ fn d_clip() -> Option<f64> {
     Some(1.0)
 }
 
+/// Where the optimiser state (f32 masters and moments) lives.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Offload {
+    /// On the parameters' device.
+    #[default]
+    None,
+    /// In host memory; the update runs on the CPU (gradients go down, compute weights come back).
+    Host,
+}
+
 /// The optimiser section of a finetune config (FastWAM's recipe by default).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
@@ -97,6 +120,9 @@ pub struct OptimConfig {
     /// Global gradient-norm clip (`null` = none).
     #[serde(default = "d_clip")]
     pub grad_clip: Option<f64>,
+    /// Where the masters and moments live (`none`: the parameters' device; `host`: CPU memory).
+    #[serde(default)]
+    pub offload: Offload,
 }
 
 impl Default for OptimConfig {
@@ -109,6 +135,7 @@ impl Default for OptimConfig {
             warmup_ratio: d_warmup(),
             min_lr_ratio: d_floor(),
             grad_clip: d_clip(),
+            offload: Offload::None,
         }
     }
 }
@@ -203,8 +230,7 @@ impl CosineSchedule {
 /// is below 1. Returns the norm before clipping. Parameters without a gradient are skipped.
 pub fn clip_grad_norm(grads: &mut GradStore, vars: &[(String, Var)], max_norm: f64) -> Result<f64> {
     let norm = grad_norm(grads, vars)?;
-    let coef = max_norm / (norm + 1e-6);
-    if coef < 1.0 {
+    if let Some(coef) = clip_coefficient(norm, max_norm) {
         for (_, v) in vars {
             if let Some(g) = grads.get(v.as_tensor()) {
                 let scaled = (g * coef)?;
@@ -230,31 +256,91 @@ pub fn grad_norm(grads: &GradStore, vars: &[(String, Var)]) -> Result<f64> {
     Ok(sq.sqrt())
 }
 
+/// The dtype of the master and moments of a parameter held in `dtype`: f32 for half types,
+/// the parameter's own dtype otherwise.
+pub fn state_dtype(dtype: DType) -> DType {
+    match dtype {
+        DType::BF16 | DType::F16 => DType::F32,
+        d => d,
+    }
+}
+
+/// One parameter's optimiser state.
+struct Slot {
+    /// The f32 master weights: for half-precision parameters, and for every parameter when the
+    /// state is offloaded (then a copy of an f32 parameter). None: the parameter is its own.
+    master: Option<Tensor>,
+    m: Tensor,
+    v: Tensor,
+}
+
+/// The factor `clip_grad_norm_` scales every gradient by for global norm `norm`:
+/// `max_norm / (norm + 1e-6)` when that is below 1, else None (no scaling).
+pub fn clip_coefficient(norm: f64, max_norm: f64) -> Option<f64> {
+    let coef = max_norm / (norm + 1e-6);
+    (coef < 1.0).then_some(coef)
+}
+
 /// AdamW over named parameters, with state that can be saved and restored exactly.
 pub struct AdamW {
     cfg: OptimConfig,
     vars: Vec<(String, Var)>,
     step: u64,
-    m: Vec<Tensor>,
-    v: Vec<Tensor>,
+    slots: Vec<Slot>,
 }
 
 impl AdamW {
-    /// A fresh optimiser (step 0, zero moments in each parameter's dtype).
+    /// A fresh optimiser (step 0, zero moments; f32 masters copied from half-precision
+    /// parameters; all on the host with `offload: host`).
     pub fn new(vars: Vec<(String, Var)>, cfg: OptimConfig) -> Result<Self> {
         cfg.validate()?;
-        let m = vars
+        let slots = vars
             .iter()
-            .map(|(_, v)| v.as_tensor().zeros_like())
-            .collect::<candle_core::Result<Vec<_>>>()?;
-        let v = m.clone();
+            .map(|(_, v)| Self::fresh_slot(&cfg, v))
+            .collect::<Result<Vec<_>>>()?;
         Ok(Self {
             cfg,
             vars,
             step: 0,
-            m,
-            v,
+            slots,
         })
+    }
+
+    fn state_device(cfg: &OptimConfig, var: &Var) -> Device {
+        match cfg.offload {
+            Offload::None => var.device().clone(),
+            Offload::Host => Device::Cpu,
+        }
+    }
+
+    /// True when the parameter needs a separate master (half dtype or offloaded state).
+    fn has_master(cfg: &OptimConfig, var: &Var) -> bool {
+        state_dtype(var.dtype()) != var.dtype() || cfg.offload == Offload::Host
+    }
+
+    /// The parameter's value as master weights (f32 for half dtypes, on the state device).
+    fn master_of(cfg: &OptimConfig, var: &Var) -> Result<Tensor> {
+        let dev = Self::state_device(cfg, var);
+        Ok(var
+            .as_tensor()
+            .detach()
+            .to_device(&dev)?
+            .to_dtype(state_dtype(var.dtype()))?
+            .copy()?)
+    }
+
+    fn fresh_slot(cfg: &OptimConfig, var: &Var) -> Result<Slot> {
+        let master = if Self::has_master(cfg, var) {
+            Some(Self::master_of(cfg, var)?)
+        } else {
+            None
+        };
+        let m = match &master {
+            Some(t) => t.zeros_like()?,
+            None => var.as_tensor().zeros_like()?,
+        };
+        let v = m.clone();
+        Ok(Slot { master, m, v })
     }
 
     /// Steps taken so far.
@@ -272,9 +358,21 @@ impl AdamW {
         &self.cfg
     }
 
+    /// The f32 master weights of the named parameter, when it has one.
+    pub fn master(&self, name: &str) -> Option<&Tensor> {
+        let i = self.vars.iter().position(|(n, _)| n == name)?;
+        self.slots[i].master.as_ref()
+    }
+
     /// One AdamW step at learning rate `lr`. A parameter without a gradient is left alone
     /// (as PyTorch skips a parameter whose `.grad` is None), its moments unchanged.
     pub fn step(&mut self, grads: &GradStore, lr: f64) -> Result<()> {
+        self.step_scaled(grads, lr, None)
+    }
+
+    /// [`AdamW::step`] with every gradient multiplied by `scale` first, in the state dtype (f32
+    /// for half-precision parameters): the clip coefficient of [`clip_coefficient`].
+    pub fn step_scaled(&mut self, grads: &GradStore, lr: f64, scale: Option<f64>) -> Result<()> {
         self.step += 1;
         let (b1, b2) = self.cfg.betas;
         let t = self.step as i32;
@@ -285,39 +383,57 @@ impl AdamW {
             let Some(g) = grads.get(var.as_tensor()) else {
                 continue;
             };
-            let g = g.to_dtype(var.dtype())?;
-            let p = var.as_tensor().detach();
+            let slot = &mut self.slots[i];
+            let g = g
+                .to_device(slot.m.device())?
+                .to_dtype(state_dtype(var.dtype()))?;
+            let g = match scale {
+                Some(c) => (g * c)?,
+                None => g,
+            };
+            let p = match &slot.master {
+                Some(mw) => mw.clone(),
+                None => var.as_tensor().detach(),
+            };
             let p = if self.cfg.weight_decay != 0.0 {
                 (p * (1.0 - lr * self.cfg.weight_decay))?
             } else {
                 p
             };
-            let m = (&self.m[i] + ((&g - &self.m[i])? * (1.0 - b1))?)?;
-            let v = ((&self.v[i] * b2)? + (g.sqr()? * (1.0 - b2))?)?;
+            let m = (&slot.m + ((&g - &slot.m)? * (1.0 - b1))?)?;
+            let v = ((&slot.v * b2)? + (g.sqr()? * (1.0 - b2))?)?;
             let denom = ((v.sqrt()? / bc2_sqrt)? + self.cfg.eps)?;
             let upd = ((&m / denom)? * step_size)?;
-            var.set(&(p - upd)?)?;
-            self.m[i] = m;
-            self.v[i] = v;
+            let p = (p - upd)?;
+            match &mut slot.master {
+                Some(mw) => {
+                    var.set(&p.to_dtype(var.dtype())?.to_device(var.device())?)?;
+                    *mw = p;
+                }
+                None => var.set(&p)?,
+            }
+            slot.m = m;
+            slot.v = v;
         }
         Ok(())
     }
 
-    /// The state as tensors: `adamw.step` (i64 `[1]`), `adamw.m.<name>`, `adamw.v.<name>`.
+    /// The state as tensors: `adamw.step` (i64 `[1]`), `adamw.m.<name>`, `adamw.v.<name>`, and
+    /// `adamw.master.<name>` (f32) for every half-precision parameter.
     pub fn state_tensors(&self) -> Result<BTreeMap<String, Tensor>> {
         let mut out = BTreeMap::new();
-        let dev = self
-            .vars
-            .first()
-            .map(|(_, v)| v.device().clone())
-            .unwrap_or(Device::Cpu);
         out.insert(
             "adamw.step".to_string(),
-            Tensor::new(&[self.step as i64], &dev)?,
+            Tensor::new(&[self.step as i64], &Device::Cpu)?,
         );
-        for (i, (name, _)) in self.vars.iter().enumerate() {
-            out.insert(format!("adamw.m.{name}"), self.m[i].clone());
-            out.insert(format!("adamw.v.{name}"), self.v[i].clone());
+        for ((name, var), slot) in self.vars.iter().zip(&self.slots) {
+            out.insert(format!("adamw.m.{name}"), slot.m.clone());
+            out.insert(format!("adamw.v.{name}"), slot.v.clone());
+            if let Some(mw) = &slot.master {
+                if state_dtype(var.dtype()) != var.dtype() {
+                    out.insert(format!("adamw.master.{name}"), mw.clone());
+                }
+            }
         }
         Ok(out)
     }
@@ -330,7 +446,9 @@ impl AdamW {
     }
 
     /// Restore the state from tensors written by [`AdamW::state_tensors`]; every parameter must
-    /// have its moments with its shape and dtype, and no other parameter may be present.
+    /// have its moments (and, for a half-precision parameter, its master) with its shape and
+    /// state dtype, and no other tensor may be present. A half-precision parameter is then
+    /// rewritten from its master; the master of an offloaded f32 parameter is copied from it.
     pub fn load_state(&mut self, mut t: HashMap<String, Tensor>, origin: &str) -> Result<()> {
         let err = |msg: String| OptimError::State {
             path: origin.to_string(),
@@ -343,40 +461,59 @@ impl AdamW {
         let step = *step
             .first()
             .ok_or_else(|| err("empty `adamw.step`".into()))?;
-        let dev = self
-            .vars
-            .first()
-            .map(|(_, v)| v.device().clone())
-            .unwrap_or(Device::Cpu);
-        let mut m = Vec::with_capacity(self.vars.len());
-        let mut v = Vec::with_capacity(self.vars.len());
+        let mut slots = Vec::with_capacity(self.vars.len());
         for (name, var) in &self.vars {
-            for (kind, out) in [("m", &mut m), ("v", &mut v)] {
+            let sd = state_dtype(var.dtype());
+            let dev = Self::state_device(&self.cfg, var);
+            let mut take = |kind: &str| -> Result<Tensor> {
                 let key = format!("adamw.{kind}.{name}");
                 let x = t.remove(&key).ok_or_else(|| {
-                    err(format!("missing `{key}` (the state is of another model?)"))
+                    let hint = if kind == "master" {
+                        " (the state was written by a run in another dtype?)"
+                    } else {
+                        " (the state is of another model?)"
+                    };
+                    err(format!("missing `{key}`{hint}"))
                 })?;
-                if x.dims() != var.dims() || x.dtype() != var.dtype() {
+                if x.dims() != var.dims() || x.dtype() != sd {
                     return Err(err(format!(
-                        "`{key}` is {:?} {:?}, the parameter is {:?} {:?}",
+                        "`{key}` is {:?} {:?}, expected {:?} {:?} (the parameter is {:?})",
                         x.dims(),
                         x.dtype(),
                         var.dims(),
+                        sd,
                         var.dtype()
                     )));
                 }
-                out.push(x.to_device(&dev)?);
-            }
+                Ok(x.to_device(&dev)?)
+            };
+            let m = take("m")?;
+            let v = take("v")?;
+            let master = if sd != var.dtype() {
+                Some(take("master")?)
+            } else if self.cfg.offload == Offload::Host {
+                Some(Self::master_of(&self.cfg, var)?)
+            } else {
+                None
+            };
+            slots.push(Slot { master, m, v });
         }
         if let Some(k) = t.keys().next() {
             return Err(err(format!(
-                "unexpected `{k}` ({} extra tensors): the state belongs to a different parameter set",
+                "unexpected `{k}` ({} extra tensors): the state belongs to a different parameter \
+                 set or dtype",
                 t.len()
             )));
         }
+        for ((_, var), slot) in self.vars.iter().zip(&slots) {
+            if let Some(mw) = &slot.master {
+                if state_dtype(var.dtype()) != var.dtype() {
+                    var.set(&mw.to_dtype(var.dtype())?.to_device(var.device())?)?;
+                }
+            }
+        }
         self.step = step as u64;
-        self.m = m;
-        self.v = v;
+        self.slots = slots;
         Ok(())
     }
 

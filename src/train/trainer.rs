@@ -15,7 +15,7 @@ use candle_core::{Tensor, Var};
 use rand::rngs::StdRng;
 use rand::SeedableRng;
 
-use super::optim::{clip_grad_norm, grad_norm, AdamW, CosineSchedule};
+use super::optim::{clip_coefficient, grad_norm, AdamW, CosineSchedule};
 use super::run::{load_checkpoint, RunDir, TrainingState};
 use super::TrainError;
 use crate::robust::{scalar_f64, RobustConfig, RobustParams};
@@ -336,11 +336,15 @@ impl<'a, M: WorldActionModel> Trainer<'a, M> {
                 }
             });
         }
-        let mut grads = grads.expect("at least one micro-batch");
-        let gn = match self.opt.config().grad_clip {
-            Some(c) => clip_grad_norm(&mut grads, &vars, c)?,
-            None => grad_norm(&grads, &vars)?,
-        };
+        let grads = grads.expect("at least one micro-batch");
+        // the norm in f64 (exact from bf16 or f32 gradients); the clip factor is applied by the
+        // optimiser in the state dtype (f32 for half-precision parameters)
+        let gn = grad_norm(&grads, &vars)?;
+        let scale = self
+            .opt
+            .config()
+            .grad_clip
+            .and_then(|c| clip_coefficient(gn, c));
         if !gn.is_finite() {
             return Err(TrainError::NonFinite {
                 step: self.step + 1,
@@ -349,7 +353,7 @@ impl<'a, M: WorldActionModel> Trainer<'a, M> {
             });
         }
         let lr = self.schedule.lr_at(self.step);
-        self.opt.step(&grads, lr)?;
+        self.opt.step_scaled(&grads, lr, scale)?;
         self.step += 1;
         Ok(StepMetrics {
             step: self.step,
