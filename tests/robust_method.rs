@@ -51,7 +51,8 @@ fn clamped_and_other_layouts_reach_every_parameter() {
         let pos = cfg.query_positions(l);
         assert!(pos.iter().all(|p| p.unwrap() <= (l - 1) as f64));
         assert_eq!(pos[k - 1], Some(((t_f * delta).min(l) - 1) as f64));
-        let p = RobustParams::init(&cfg, model.action_width(), 3, model.device()).unwrap();
+        let p =
+            RobustParams::init(&cfg, model.action_width(), 3, model.device(), DType::F32).unwrap();
         let z = Tensor::ones((b, k, cfg.d_z), DType::F32, model.device()).unwrap();
         let s = training_step(&model, &cfg, Some(&p), &batch, &draws, Some(&z)).unwrap();
         assert_eq!(s.cos.as_ref().unwrap().dims(), [b, k]);
@@ -83,7 +84,7 @@ fn no_temporal_pe_moves_only_the_query_positions() {
     let cfg = case_config(&fx.json).unwrap();
     let mut nope = cfg.clone();
     nope.ablation = Ablation::NoTemporalPe;
-    let p = RobustParams::init(&cfg, model.action_width(), 3, model.device()).unwrap();
+    let p = RobustParams::init(&cfg, model.action_width(), 3, model.device(), DType::F32).unwrap();
     let z = fx.get("input.targets").unwrap();
     let a = training_step(&model, &cfg, Some(&p), &batch, &draws, Some(z)).unwrap();
     let n = training_step(&model, &nope, Some(&p), &batch, &draws, Some(z)).unwrap();
