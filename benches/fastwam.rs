@@ -223,7 +223,8 @@ fn bench_config(root: &Path, g: &Geometry, runs: usize, threads: usize) -> Ours 
         ..rcfg.clone()
     };
     let k = rcfg.num_queries();
-    let params = RobustParams::init(&rcfg, model.action_width(), 0, &dev).expect("params");
+    let params =
+        RobustParams::init(&rcfg, model.action_width(), 0, &dev, model.dtype()).expect("params");
     let targets = randn(&mut rng, &[b, k, D_Z]);
 
     let vd = &cfg.video_dit_config;
