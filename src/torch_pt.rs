@@ -7,6 +7,13 @@
 //! other than `archive/` (FastWAM's atomic save leaves `.<name>.tmp/`), and tensors that are
 //! views into a larger storage (`storage_offset` > 0, a storage bigger than the tensor).
 //!
+//! Reading is safe on untrusted files: `data.pkl` runs on our own bounded pickle machine (no
+//! code is executed; globals outside a short allow-list are refused by name; objects built or
+//! copied through the memo are charged to a budget proportional to the pickle's size; nesting is
+//! capped), every size, stride and offset is checked arithmetic, and no record is read past the
+//! size the pickle derives for it or the file's own length, whatever its zip header declares.
+//! See [`limits`].
+//!
 //! Writing reproduces PyTorch 2.x byte layout: stored (uncompressed) records in PyTorch's
 //! order, local headers with a `FB` extra field padding each record to 64 bytes, data
 //! descriptors, a zip64 end record, and the same pickle opcodes and memo indices (dicts are
@@ -18,7 +25,7 @@ use std::collections::HashMap;
 use std::io::{Read, Write};
 use std::path::Path;
 
-use candle_core::pickle::{Object, Stack};
+use candle_core::pickle::Object;
 
 /// Element types of `torch.save` storages we read and write.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -113,8 +120,8 @@ pub struct PtArchive {
     pub prefix: String,
     /// Record names in file order, prefix included.
     pub records: Vec<String>,
-    /// `(name, tensor, storage info)`; the order is the pickle parser's (candle reverses each
-    /// `SETITEMS` batch), so look tensors up by name ([`PtArchive::get`]).
+    /// `(name, tensor, storage info)` in the pickle's (the dict's) order; look tensors up by
+    /// name ([`PtArchive::get`]).
     pub tensors: Vec<(String, PtTensor, PtStorageInfo)>,
 }
 
@@ -139,9 +146,8 @@ pub enum PtValue {
     Int(i64),
     /// A Python `str`.
     Str(String),
-    /// A `dict` / `OrderedDict` with string keys, in the pickle parser's order (candle reverses
-    /// each `SETITEMS` batch), so look entries up by name. A state dict's `_metadata` (set by
-    /// `BUILD`) appears as one more entry.
+    /// A `dict` / `OrderedDict` with string keys, in the dict's order. A state dict's
+    /// `_metadata` (set by `BUILD`) appears as one more entry.
     Dict(Vec<(String, PtValue)>),
     /// Anything else (lists, floats, unknown classes), described for error messages.
     Other(String),
@@ -161,23 +167,52 @@ pub struct PtFile {
 /// An open archive: its records, record prefix and the unpickled `data.pkl`.
 struct Opened {
     zip: zip::ZipArchive<std::io::BufReader<std::fs::File>>,
+    /// The archive's length on disk: no record can be longer.
+    file_len: u64,
     prefix: String,
     records: Vec<String>,
     obj: Object,
 }
 
-fn read_record<R: Read + std::io::Seek>(zip: &mut zip::ZipArchive<R>, name: &str) -> Res<Vec<u8>> {
-    let mut f = zip
+/// Read record `name`, refusing one that declares or holds more than `cap` bytes (`what` says
+/// where the cap comes from). The declared size is never trusted for allocation: at most `cap`
+/// bytes are read, and `cap` never exceeds the archive's own length (records are stored, not
+/// compressed).
+fn read_record<R: Read + std::io::Seek>(
+    zip: &mut zip::ZipArchive<R>,
+    name: &str,
+    cap: u64,
+    what: &str,
+) -> Res<Vec<u8>> {
+    let f = zip
         .by_name(name)
         .map_err(|e| format!("missing record {name}: {e}"))?;
-    let mut buf = Vec::with_capacity(f.size() as usize);
-    f.read_to_end(&mut buf)
+    let declared = f.size();
+    if declared > cap {
+        return Err(format!(
+            "record {name} declares {declared} bytes, more than the {cap} it may hold ({what}): \
+             a corrupt or crafted archive"
+        ));
+    }
+    let mut buf = Vec::with_capacity(declared as usize);
+    f.take(cap + 1)
+        .read_to_end(&mut buf)
         .map_err(|e| format!("cannot read record {name}: {e}"))?;
+    if buf.len() as u64 > cap {
+        return Err(format!(
+            "record {name} holds more than the {cap} bytes it may ({what}): a corrupt or crafted \
+             archive"
+        ));
+    }
     Ok(buf)
 }
 
 fn open(path: &Path) -> Res<Opened> {
     let file = std::fs::File::open(path).map_err(|e| format!("cannot open: {e}"))?;
+    let file_len = file
+        .metadata()
+        .map_err(|e| format!("cannot stat: {e}"))?
+        .len();
     let mut zip = zip::ZipArchive::new(std::io::BufReader::new(file))
         .map_err(|e| format!("not a torch.save zip archive: {e}"))?;
     let records: Vec<String> = (0..zip.len())
@@ -185,6 +220,13 @@ fn open(path: &Path) -> Res<Opened> {
             let f = zip
                 .by_index(i)
                 .map_err(|e| format!("bad zip entry {i}: {e}"))?;
+            if f.compression() != zip::CompressionMethod::Stored {
+                return Err(format!(
+                    "zip entry {:?} is compressed ({:?}); torch.save stores records uncompressed",
+                    f.name().unwrap_or("?"),
+                    f.compression()
+                ));
+            }
             f.name()
                 .map(|n| n.to_string())
                 .map_err(|e| format!("bad zip entry name {i}: {e}"))
@@ -197,7 +239,7 @@ fn open(path: &Path) -> Res<Opened> {
         .clone();
     let prefix = pkl.strip_suffix("data.pkl").unwrap_or("").to_string();
     if records.iter().any(|r| *r == format!("{prefix}byteorder")) {
-        let order = read_record(&mut zip, &format!("{prefix}byteorder"))?;
+        let order = read_record(&mut zip, &format!("{prefix}byteorder"), 16, "a byte order name")?;
         if order != b"little" {
             return Err(format!(
                 "byteorder {:?} is not supported (only little-endian)",
@@ -205,20 +247,547 @@ fn open(path: &Path) -> Res<Opened> {
             ));
         }
     }
-    let pickle = read_record(&mut zip, &pkl)?;
-    let mut stack = Stack::empty();
-    stack
-        .read_loop(&mut std::io::BufReader::new(pickle.as_slice()))
-        .map_err(|e| format!("cannot parse data.pkl: {e}"))?;
-    let obj = stack
-        .finalize()
+    let pickle = read_record(
+        &mut zip,
+        &pkl,
+        limits::MAX_PICKLE_BYTES.min(file_len),
+        "the pickle limit, or the file's length",
+    )?;
+    let obj = Unpickler::new(&pickle)
+        .run()
         .map_err(|e| format!("cannot parse data.pkl: {e}"))?;
     Ok(Opened {
         zip,
+        file_len,
         prefix,
         records,
         obj,
     })
+}
+/// Limits on what a `torch.save` file may make the reader do. A file inside them reads; one
+/// outside is refused with an error naming the limit, before the memory is taken.
+pub mod limits {
+    /// Largest `data.pkl` record read (a 1651-tensor FastWAM state dict's is about 250 KiB).
+    pub const MAX_PICKLE_BYTES: u64 = 64 << 20;
+    /// Objects the unpickler may materialise, in estimated bytes, per byte of `data.pkl`.
+    /// Memo gets copy their object, so this is what bounds a "memo bomb"; a real state dict
+    /// costs about 30 per byte.
+    pub const OBJECT_BYTES_PER_PICKLE_BYTE: usize = 256;
+    /// Object bytes allowed on top of the per-byte budget (small files).
+    pub const OBJECT_BYTES_BASE: usize = 1 << 20;
+    /// Deepest nesting of tuples / lists / dicts (a state dict nests about 8 deep).
+    pub const MAX_DEPTH: usize = 64;
+    /// Longest `GLOBAL` module or name.
+    pub const MAX_GLOBAL_NAME: usize = 256;
+    /// The tensors copied out may total at most this many times the file's length (views
+    /// sharing a storage, as tied weights do, are each copied).
+    pub const MAX_VIEW_AMPLIFICATION: u64 = 8;
+}
+
+/// The globals a `torch.save` state dict may name: tensor rebuilds, the storage classes we
+/// read, and `OrderedDict`. Anything else is refused (nothing is ever executed, but a file that
+/// names `os.system` or a custom class is not a state dict we understand).
+const ALLOWED_GLOBALS: &[(&str, &str)] = &[
+    ("torch._utils", "_rebuild_tensor_v2"),
+    ("torch._utils", "_rebuild_parameter"),
+    ("collections", "OrderedDict"),
+    ("torch", "BoolStorage"),
+    ("torch", "ByteStorage"),
+    ("torch", "IntStorage"),
+    ("torch", "LongStorage"),
+    ("torch", "HalfStorage"),
+    ("torch", "BFloat16Storage"),
+    ("torch", "FloatStorage"),
+    ("torch", "DoubleStorage"),
+];
+
+/// Estimated bytes of one object node (an `Object` plus its slot in a parent `Vec`).
+const NODE_BYTES: usize = std::mem::size_of::<Object>() + 8;
+
+/// A stack or memo slot: the object, its estimated size and its nesting depth.
+#[derive(Clone)]
+struct Item {
+    obj: Object,
+    cost: usize,
+    depth: usize,
+}
+
+impl Item {
+    fn leaf(obj: Object) -> Self {
+        let extra = match &obj {
+            Object::Unicode(s) => s.len(),
+            Object::Class {
+                module_name,
+                class_name,
+            } => module_name.len() + class_name.len(),
+            _ => 0,
+        };
+        Self {
+            obj,
+            cost: NODE_BYTES + extra,
+            depth: 0,
+        }
+    }
+
+    /// A container over `children` (cost of the children plus one node, depth + 1).
+    fn parent(children: &[Item]) -> (usize, usize) {
+        let cost = NODE_BYTES + children.iter().map(|c| c.cost).sum::<usize>();
+        let depth = 1 + children.iter().map(|c| c.depth).max().unwrap_or(0);
+        (cost, depth)
+    }
+}
+
+/// A bounded pickle machine for `torch.save`'s `data.pkl` (protocols 2–4), building candle's
+/// [`Object`] tree. Every read is checked against the bytes left, every object it builds or
+/// copies (memo gets copy) is charged to a byte budget proportional to the pickle's size, and
+/// nesting is capped, so a crafted pickle ends in an error, never in an allocation it dictates.
+struct Unpickler<'a> {
+    data: &'a [u8],
+    pos: usize,
+    stack: Vec<Item>,
+    /// Stack heights at each `MARK`.
+    marks: Vec<usize>,
+    memo: HashMap<u32, Item>,
+    used: usize,
+    budget: usize,
+}
+
+impl<'a> Unpickler<'a> {
+    fn new(data: &'a [u8]) -> Self {
+        let budget = data
+            .len()
+            .saturating_mul(limits::OBJECT_BYTES_PER_PICKLE_BYTE)
+            .saturating_add(limits::OBJECT_BYTES_BASE);
+        Self {
+            data,
+            pos: 0,
+            stack: Vec::new(),
+            marks: Vec::new(),
+            memo: HashMap::new(),
+            used: 0,
+            budget,
+        }
+    }
+
+    fn err(&self, at: usize, msg: impl std::fmt::Display) -> String {
+        format!("data.pkl byte {at}: {msg}")
+    }
+
+    fn take(&mut self, n: usize) -> Res<&'a [u8]> {
+        if n > self.data.len() - self.pos {
+            return Err(self.err(
+                self.pos,
+                format!(
+                    "needs {n} more bytes but only {} are left (truncated or corrupt pickle)",
+                    self.data.len() - self.pos
+                ),
+            ));
+        }
+        let s = &self.data[self.pos..self.pos + n];
+        self.pos += n;
+        Ok(s)
+    }
+
+    fn u8(&mut self) -> Res<u8> {
+        Ok(self.take(1)?[0])
+    }
+
+    fn arr<const N: usize>(&mut self) -> Res<[u8; N]> {
+        Ok(self.take(N)?.try_into().expect("N bytes"))
+    }
+
+    fn line(&mut self) -> Res<String> {
+        let rest = &self.data[self.pos..];
+        let n = rest
+            .iter()
+            .take(limits::MAX_GLOBAL_NAME + 1)
+            .position(|&b| b == b'\n')
+            .ok_or_else(|| {
+                self.err(
+                    self.pos,
+                    format!(
+                        "GLOBAL name without a newline in its first {} bytes",
+                        limits::MAX_GLOBAL_NAME
+                    ),
+                )
+            })?;
+        let s = self.take(n + 1)?;
+        String::from_utf8(s[..n].to_vec())
+            .map_err(|_| self.err(self.pos, "GLOBAL name is not UTF-8"))
+    }
+
+    fn charge(&mut self, at: usize, cost: usize) -> Res<()> {
+        self.used = self.used.saturating_add(cost);
+        if self.used > self.budget {
+            return Err(self.err(
+                at,
+                format!(
+                    "the pickle builds more than {} bytes of objects from {} bytes ({} per byte \
+                     + {} allowed): a crafted pickle (memo bomb?), refusing to load",
+                    self.budget,
+                    self.data.len(),
+                    limits::OBJECT_BYTES_PER_PICKLE_BYTE,
+                    limits::OBJECT_BYTES_BASE
+                ),
+            ));
+        }
+        Ok(())
+    }
+
+    fn push(&mut self, at: usize, item: Item, new_cost: usize) -> Res<()> {
+        if item.depth > limits::MAX_DEPTH {
+            return Err(self.err(
+                at,
+                format!(
+                    "objects nest deeper than {} levels: not a state dict",
+                    limits::MAX_DEPTH
+                ),
+            ));
+        }
+        self.charge(at, new_cost)?;
+        self.stack.push(item);
+        Ok(())
+    }
+
+    fn push_leaf(&mut self, at: usize, obj: Object) -> Res<()> {
+        let item = Item::leaf(obj);
+        let cost = item.cost;
+        self.push(at, item, cost)
+    }
+
+    /// A container over `children`: only its own node is new memory.
+    fn push_parent(&mut self, at: usize, obj: Object, children_cost: usize, depth: usize) -> Res<()> {
+        self.push(
+            at,
+            Item {
+                obj,
+                cost: NODE_BYTES + children_cost,
+                depth,
+            },
+            NODE_BYTES,
+        )
+    }
+
+    fn pop(&mut self, at: usize) -> Res<Item> {
+        let floor = self.marks.last().copied().unwrap_or(0);
+        if self.stack.len() <= floor {
+            return Err(self.err(at, "stack underflow (corrupt pickle)"));
+        }
+        Ok(self.stack.pop().expect("checked"))
+    }
+
+    fn pop_mark(&mut self, at: usize) -> Res<Vec<Item>> {
+        let m = self
+            .marks
+            .pop()
+            .ok_or_else(|| self.err(at, "no MARK to pop to (corrupt pickle)"))?;
+        Ok(self.stack.split_off(m))
+    }
+
+    fn last(&mut self, at: usize) -> Res<&mut Item> {
+        let floor = self.marks.last().copied().unwrap_or(0);
+        if self.stack.len() <= floor {
+            return Err(self.err(at, "stack underflow (corrupt pickle)"));
+        }
+        Ok(self.stack.last_mut().expect("checked"))
+    }
+
+    /// Add `items` to the list or dict on top of the stack (`pairs`: dict items).
+    fn extend_last(&mut self, at: usize, items: Vec<Item>, pairs: bool) -> Res<()> {
+        if pairs && items.len() % 2 != 0 {
+            return Err(self.err(at, "SETITEMS with an odd number of objects"));
+        }
+        let (cost, depth) = Item::parent(&items);
+        let top = self.last(at)?;
+        top.cost += cost - NODE_BYTES;
+        top.depth = top.depth.max(depth);
+        let depth = top.depth;
+        match (&mut top.obj, pairs) {
+            (Object::Dict(d), true) => {
+                let mut it = items.into_iter();
+                while let (Some(k), Some(v)) = (it.next(), it.next()) {
+                    d.push((k.obj, v.obj));
+                }
+            }
+            (Object::List(l), false) => l.extend(items.into_iter().map(|i| i.obj)),
+            (other, _) => {
+                let what = if pairs { "dict" } else { "list" };
+                let got = describe(other);
+                return Err(self.err(at, format!("expected a {what} on the stack, got {got}")));
+            }
+        }
+        if depth > limits::MAX_DEPTH {
+            return Err(self.err(
+                at,
+                format!("objects nest deeper than {} levels", limits::MAX_DEPTH),
+            ));
+        }
+        Ok(())
+    }
+
+    fn memo_get(&mut self, at: usize, id: u32) -> Res<()> {
+        let Some(cost) = self.memo.get(&id).map(|i| i.cost) else {
+            return Err(self.err(at, format!("memo entry {id} was never stored")));
+        };
+        // Charge before copying: the copy is what a memo bomb multiplies.
+        self.charge(at, cost)?;
+        let item = self.memo[&id].clone();
+        self.push(at, item, 0)
+    }
+
+    fn memo_put(&mut self, at: usize, id: u32) -> Res<()> {
+        let cost = self.last(at)?.cost;
+        self.charge(at, cost)?;
+        let item = self.last(at)?.clone();
+        self.memo.insert(id, item);
+        Ok(())
+    }
+
+    fn global(&mut self, at: usize, module: String, name: String) -> Res<()> {
+        if !ALLOWED_GLOBALS
+            .iter()
+            .any(|(m, n)| *m == module && *n == name)
+        {
+            return Err(self.err(
+                at,
+                format!(
+                    "refusing the global `{module}.{name}`: a torch.save state dict names only \
+                     tensor rebuilds (torch._utils._rebuild_tensor_v2/_rebuild_parameter), \
+                     torch storage classes and collections.OrderedDict; save plain tensors \
+                     (e.g. `torch.save(model.state_dict(), path)`)"
+                ),
+            ));
+        }
+        self.push_leaf(
+            at,
+            Object::Class {
+                module_name: module,
+                class_name: name,
+            },
+        )
+    }
+
+    fn unicode(&mut self, at: usize, n: usize) -> Res<()> {
+        let b = self.take(n)?;
+        let s = std::str::from_utf8(b)
+            .map_err(|_| self.err(at, "string is not UTF-8"))?
+            .to_string();
+        self.push_leaf(at, Object::Unicode(s))
+    }
+
+    fn tuple(&mut self, at: usize, items: Vec<Item>) -> Res<()> {
+        let (cost, depth) = Item::parent(&items);
+        let obj = Object::Tuple(items.into_iter().map(|i| i.obj).collect());
+        self.push_parent(at, obj, cost - NODE_BYTES, depth)
+    }
+
+    /// `callable(args)` for REDUCE / NEWOBJ: `OrderedDict()` becomes an empty dict, anything
+    /// else (the allow-listed tensor rebuilds) stays a [`Object::Reduce`] for the caller.
+    fn reduce(&mut self, at: usize) -> Res<()> {
+        let args = self.pop(at)?;
+        let callable = self.pop(at)?;
+        if matches!(&callable.obj, Object::Class { module_name, class_name }
+            if module_name == "collections" && class_name == "OrderedDict")
+        {
+            return self.push_leaf(at, Object::Dict(vec![]));
+        }
+        let (cost, depth) = Item::parent(&[callable.clone_meta(), args.clone_meta()]);
+        let obj = Object::Reduce {
+            callable: Box::new(callable.obj),
+            args: Box::new(args.obj),
+        };
+        self.push_parent(at, obj, cost - NODE_BYTES, depth)
+    }
+
+    /// Run to STOP; the object left on the stack.
+    fn run(mut self) -> Res<Object> {
+        loop {
+            let at = self.pos;
+            let op = self.u8()?;
+            match op {
+                0x80 => {
+                    let v = self.u8()?;
+                    if v > 5 {
+                        return Err(self.err(at, format!("unknown pickle protocol {v}")));
+                    }
+                }
+                0x95 => {
+                    self.take(8)?; // FRAME: the length of the next frame, nothing to do
+                }
+                b'c' => {
+                    let module = self.line()?;
+                    let name = self.line()?;
+                    self.global(at, module, name)?;
+                }
+                0x93 => {
+                    // STACK_GLOBAL
+                    let name = self.pop(at)?.obj;
+                    let module = self.pop(at)?.obj;
+                    match (module, name) {
+                        (Object::Unicode(m), Object::Unicode(n)) => self.global(at, m, n)?,
+                        _ => return Err(self.err(at, "STACK_GLOBAL without two strings")),
+                    }
+                }
+                b'K' => {
+                    let v = self.u8()?;
+                    self.push_leaf(at, Object::Int(v as i32))?
+                }
+                b'M' => {
+                    let v = u16::from_le_bytes(self.arr()?);
+                    self.push_leaf(at, Object::Int(v as i32))?
+                }
+                b'J' => {
+                    let v = i32::from_le_bytes(self.arr()?);
+                    self.push_leaf(at, Object::Int(v))?
+                }
+                0x8a => {
+                    let n = self.u8()? as usize;
+                    if n > 8 {
+                        return Err(self.err(at, format!("LONG1 of {n} bytes does not fit i64")));
+                    }
+                    let b = self.take(n)?;
+                    let mut buf = if b.last().is_some_and(|x| x & 0x80 != 0) {
+                        [0xff; 8]
+                    } else {
+                        [0; 8]
+                    };
+                    buf[..n].copy_from_slice(b);
+                    self.push_leaf(at, Object::Long(i64::from_le_bytes(buf)))?
+                }
+                b'G' => {
+                    let v = f64::from_be_bytes(self.arr()?);
+                    self.push_leaf(at, Object::Float(v))?
+                }
+                b'N' => self.push_leaf(at, Object::None)?,
+                0x88 => self.push_leaf(at, Object::Bool(true))?,
+                0x89 => self.push_leaf(at, Object::Bool(false))?,
+                b'X' => {
+                    let n = u32::from_le_bytes(self.arr()?) as usize;
+                    self.unicode(at, n)?
+                }
+                0x8c => {
+                    let n = self.u8()? as usize;
+                    self.unicode(at, n)?
+                }
+                b')' => self.tuple(at, vec![])?,
+                b't' => {
+                    let items = self.pop_mark(at)?;
+                    self.tuple(at, items)?
+                }
+                0x85..=0x87 => {
+                    let n = (op - 0x84) as usize;
+                    let mut items = Vec::with_capacity(n);
+                    for _ in 0..n {
+                        items.push(self.pop(at)?);
+                    }
+                    items.reverse();
+                    self.tuple(at, items)?
+                }
+                b']' => self.push_leaf(at, Object::List(vec![]))?,
+                b'}' => self.push_leaf(at, Object::Dict(vec![]))?,
+                b'(' => {
+                    self.marks.push(self.stack.len());
+                    // A mark costs a slot; charge it so a run of MARKs stays bounded.
+                    self.charge(at, NODE_BYTES)?;
+                }
+                b'a' => {
+                    let v = self.pop(at)?;
+                    self.extend_last(at, vec![v], false)?
+                }
+                b'e' => {
+                    let items = self.pop_mark(at)?;
+                    self.extend_last(at, items, false)?
+                }
+                b's' => {
+                    let v = self.pop(at)?;
+                    let k = self.pop(at)?;
+                    self.extend_last(at, vec![k, v], true)?
+                }
+                b'u' => {
+                    let items = self.pop_mark(at)?;
+                    self.extend_last(at, items, true)?
+                }
+                b'd' => {
+                    let items = self.pop_mark(at)?;
+                    self.push_leaf(at, Object::Dict(vec![]))?;
+                    self.extend_last(at, items, true)?
+                }
+                b'Q' => {
+                    let pid = self.pop(at)?;
+                    let (cost, depth) = Item::parent(std::slice::from_ref(&pid));
+                    let obj = Object::PersistentLoad(Box::new(pid.obj));
+                    self.push_parent(at, obj, cost - NODE_BYTES, depth)?
+                }
+                b'R' | 0x81 => self.reduce(at)?,
+                b'b' => {
+                    let args = self.pop(at)?;
+                    let obj = self.pop(at)?;
+                    let (cost, depth) = Item::parent(&[obj.clone_meta(), args.clone_meta()]);
+                    let built = match (obj.obj, args.obj) {
+                        (Object::Dict(mut o), Object::Dict(mut a)) => {
+                            o.append(&mut a);
+                            Object::Dict(o)
+                        }
+                        (o, a) => Object::Build {
+                            callable: Box::new(o),
+                            args: Box::new(a),
+                        },
+                    };
+                    self.push_parent(at, built, cost - NODE_BYTES, depth)?
+                }
+                b'q' => {
+                    let id = self.u8()? as u32;
+                    self.memo_put(at, id)?
+                }
+                b'r' => {
+                    let id = u32::from_le_bytes(self.arr()?);
+                    self.memo_put(at, id)?
+                }
+                0x94 => {
+                    let id = self.memo.len() as u32;
+                    self.memo_put(at, id)?
+                }
+                b'h' => {
+                    let id = self.u8()? as u32;
+                    self.memo_get(at, id)?
+                }
+                b'j' => {
+                    let id = u32::from_le_bytes(self.arr()?);
+                    self.memo_get(at, id)?
+                }
+                b'0' => {
+                    self.pop(at)?;
+                }
+                b'.' => {
+                    if !self.marks.is_empty() {
+                        return Err(self.err(at, "STOP inside an open MARK"));
+                    }
+                    let top = self.pop(at)?;
+                    return Ok(top.obj);
+                }
+                other => {
+                    return Err(self.err(
+                        at,
+                        format!(
+                            "opcode 0x{other:02x} is not one torch.save writes (corrupt or not a \
+                             state dict)"
+                        ),
+                    ))
+                }
+            }
+        }
+    }
+}
+
+impl Item {
+    /// The size and depth without the object (for [`Item::parent`] over moved children).
+    fn clone_meta(&self) -> Item {
+        Item {
+            obj: Object::None,
+            cost: self.cost,
+            depth: self.depth,
+        }
+    }
 }
 
 /// A tensor whose bytes are still in its storage record.
@@ -229,13 +798,69 @@ struct Pending {
     shape: Vec<usize>,
 }
 
-/// Copy every pending tensor out of its storage. Each storage record is read once and dropped
-/// after its last view, so peak memory is the tensors plus one storage.
+/// Check the storages and views the pickle declares against the archive before reading any
+/// record: sizes computed with checked arithmetic, every storage within the file's length,
+/// every view inside its storage, and the tensors together at most
+/// [`limits::MAX_VIEW_AMPLIFICATION`] times the file. Returns each storage's byte size.
+fn plan_storages<'p>(pending: &'p [Pending], file_len: u64) -> Res<HashMap<&'p str, u64>> {
+    let mut sizes: HashMap<&str, (PtDType, u64)> = HashMap::new();
+    let mut total_out: u64 = 0;
+    for p in pending {
+        let (name, dtype, info) = (&p.name, p.dtype, &p.info);
+        let bytes = (info.storage_numel as u64)
+            .checked_mul(dtype.size() as u64)
+            .ok_or_else(|| {
+                format!(
+                    "entry {name:?}: storage data/{} of {} elements overflows",
+                    info.key, info.storage_numel
+                )
+            })?;
+        match sizes.get(info.key.as_str()) {
+            Some(&(d, b)) if d != dtype || b != bytes => {
+                return Err(format!(
+                    "entry {name:?}: storage data/{} is declared twice, as {b} bytes of {d:?} \
+                     and as {bytes} bytes of {dtype:?}",
+                    info.key
+                ))
+            }
+            Some(_) => {}
+            None => {
+                if bytes > file_len {
+                    return Err(format!(
+                        "entry {name:?}: storage data/{} declares {} elements ({bytes} bytes) but \
+                         the whole file is {file_len} bytes: a corrupt or crafted archive",
+                        info.key, info.storage_numel
+                    ));
+                }
+                sizes.insert(&info.key, (dtype, bytes));
+            }
+        }
+        let numel = check_view(&p.shape, &info.stride, info.offset, info.storage_numel)
+            .map_err(|e| format!("entry {name:?}: {e}"))?;
+        total_out = total_out.saturating_add((numel as u64).saturating_mul(dtype.size() as u64));
+    }
+    let stored: u64 = sizes.values().map(|(_, b)| *b).sum();
+    let max_out = file_len.saturating_mul(limits::MAX_VIEW_AMPLIFICATION);
+    if total_out > max_out {
+        return Err(format!(
+            "the tensors' views add up to {total_out} bytes, more than {} times the {file_len}-byte \
+             file ({stored} bytes of storages): a crafted archive",
+            limits::MAX_VIEW_AMPLIFICATION
+        ));
+    }
+    Ok(sizes.into_iter().map(|(k, (_, b))| (k, b)).collect())
+}
+
+/// Copy every pending tensor out of its storage. Each storage record is read once (capped at
+/// the size the pickle declares for it) and dropped after its last view, so peak memory is the
+/// tensors plus one storage.
 fn resolve<R: Read + std::io::Seek>(
     zip: &mut zip::ZipArchive<R>,
+    file_len: u64,
     prefix: &str,
     pending: &[Pending],
 ) -> Res<Vec<PtTensor>> {
+    let sizes = plan_storages(pending, file_len)?;
     let mut last_use: HashMap<&str, usize> = HashMap::new();
     for (i, p) in pending.iter().enumerate() {
         last_use.insert(&p.info.key, i);
@@ -245,11 +870,17 @@ fn resolve<R: Read + std::io::Seek>(
     for (i, p) in pending.iter().enumerate() {
         let (name, dtype, info) = (&p.name, p.dtype, &p.info);
         if !storages.contains_key(info.key.as_str()) {
-            let bytes = read_record(zip, &format!("{prefix}data/{}", info.key))?;
+            let want = sizes[info.key.as_str()];
+            let bytes = read_record(
+                zip,
+                &format!("{prefix}data/{}", info.key),
+                want,
+                "the storage size data.pkl declares",
+            )?;
             storages.insert(&info.key, bytes);
         }
         let storage = &storages[info.key.as_str()];
-        if storage.len() != info.storage_numel * dtype.size() {
+        if storage.len() as u64 != sizes[info.key.as_str()] {
             return Err(format!(
                 "entry {name:?}: storage data/{} has {} bytes, expected {} elements of {} bytes",
                 info.key,
@@ -276,19 +907,20 @@ fn resolve<R: Read + std::io::Seek>(
 pub fn read_pt(path: &Path) -> Res<PtArchive> {
     let Opened {
         mut zip,
+        file_len,
         prefix,
         records,
         obj,
     } = open(path)?;
     let entries = match obj {
         Object::Dict(d) => d,
-        other => return Err(format!("data.pkl is not a dict of tensors: {other:?}")),
+        other => return Err(format!("data.pkl is not a dict of tensors: {}", describe(&other))),
     };
     let mut pending = Vec::with_capacity(entries.len());
     for (k, v) in entries {
         let name = match k {
             Object::Unicode(s) => s,
-            other => return Err(format!("dict key {other:?} is not a string")),
+            other => return Err(format!("dict key {} is not a string", describe(&other))),
         };
         let (dtype, info, shape) = rebuild_args(v).map_err(|e| format!("entry {name:?}: {e}"))?;
         pending.push(Pending {
@@ -298,7 +930,7 @@ pub fn read_pt(path: &Path) -> Res<PtArchive> {
             shape,
         });
     }
-    let tensors = resolve(&mut zip, &prefix, &pending)?;
+    let tensors = resolve(&mut zip, file_len, &prefix, &pending)?;
     Ok(PtArchive {
         prefix,
         records,
@@ -364,13 +996,31 @@ fn to_node(obj: Object, path: &str, pending: &mut Vec<Pending>) -> Res<Node> {
     })
 }
 
+/// `{obj:?}`, cut at 120 characters without formatting the rest (a crafted object can be
+/// large).
 fn describe(obj: &Object) -> String {
-    let s = format!("{obj:?}");
-    if s.chars().count() > 120 {
-        format!("{}…", s.chars().take(120).collect::<String>())
-    } else {
-        s
+    struct Capped(String);
+    impl std::fmt::Write for Capped {
+        fn write_str(&mut self, s: &str) -> std::fmt::Result {
+            for c in s.chars() {
+                if self.0.chars().count() >= 120 {
+                    return Err(std::fmt::Error);
+                }
+                self.0.push(c);
+            }
+            Ok(())
+        }
     }
+    let mut w = Capped(String::new());
+    use std::fmt::Write as _;
+    match write!(w, "{obj:?}") {
+        Ok(()) => w.0,
+        Err(_) => format!("{}…", w.0),
+    }
+}
+
+fn describe_opt(obj: &Option<Object>) -> String {
+    obj.as_ref().map_or_else(|| "nothing".to_string(), describe)
 }
 
 fn to_value(node: Node, tensors: &mut [Option<PtTensor>]) -> PtValue {
@@ -393,13 +1043,14 @@ fn to_value(node: Node, tensors: &mut [Option<PtTensor>]) -> PtValue {
 pub fn read_pt_value(path: &Path) -> Res<PtFile> {
     let Opened {
         mut zip,
+        file_len,
         prefix,
         records,
         obj,
     } = open(path)?;
     let mut pending = vec![];
     let node = to_node(obj, "", &mut pending)?;
-    let mut tensors: Vec<Option<PtTensor>> = resolve(&mut zip, &prefix, &pending)?
+    let mut tensors: Vec<Option<PtTensor>> = resolve(&mut zip, file_len, &prefix, &pending)?
         .into_iter()
         .map(Some)
         .collect();
@@ -415,7 +1066,7 @@ pub fn read_pt_value(path: &Path) -> Res<PtFile> {
 fn rebuild_args(obj: Object) -> Res<(PtDType, PtStorageInfo, Vec<usize>)> {
     let (callable, args) = match obj {
         Object::Reduce { callable, args } => (*callable, *args),
-        other => return Err(format!("not a tensor: {other:?}")),
+        other => return Err(format!("not a tensor: {}", describe(&other))),
     };
     match callable {
         Object::Class {
@@ -426,22 +1077,22 @@ fn rebuild_args(obj: Object) -> Res<(PtDType, PtStorageInfo, Vec<usize>)> {
                 Object::Tuple(t) if !t.is_empty() => {
                     rebuild_args(t.into_iter().next().expect("non-empty"))
                 }
-                other => Err(format!("unexpected _rebuild_parameter arguments {other:?}")),
+                other => Err(format!("unexpected _rebuild_parameter arguments {}", describe(&other))),
             };
         }
         Object::Class {
             module_name,
             class_name,
         } if module_name == "torch._utils" && class_name == "_rebuild_tensor_v2" => {}
-        other => return Err(format!("unsupported tensor constructor {other:?}")),
+        other => return Err(format!("unsupported tensor constructor {}", describe(&other))),
     }
     let mut args = match args {
         Object::Tuple(t) if t.len() >= 4 => t.into_iter(),
-        other => return Err(format!("unexpected _rebuild_tensor_v2 arguments {other:?}")),
+        other => return Err(format!("unexpected _rebuild_tensor_v2 arguments {}", describe(&other))),
     };
     let pid = match args.next() {
         Some(Object::PersistentLoad(p)) => *p,
-        other => return Err(format!("storage is not a persistent id: {other:?}")),
+        other => return Err(format!("storage is not a persistent id: {}", describe_opt(&other))),
     };
     let offset = as_usize(args.next())?;
     let shape = as_usize_tuple(args.next())?;
@@ -453,12 +1104,12 @@ fn rebuild_args(obj: Object) -> Res<(PtDType, PtStorageInfo, Vec<usize>)> {
     }
     let pid = match pid {
         Object::Tuple(t) if t.len() == 5 => t,
-        other => return Err(format!("unexpected storage id {other:?}")),
+        other => return Err(format!("unexpected storage id {}", describe(&other))),
     };
     let mut pid = pid.into_iter();
     match pid.next() {
         Some(Object::Unicode(s)) if s == "storage" => {}
-        other => return Err(format!("unexpected storage tag {other:?}")),
+        other => return Err(format!("unexpected storage tag {}", describe_opt(&other))),
     }
     let dtype = match pid.next() {
         Some(Object::Class {
@@ -466,11 +1117,11 @@ fn rebuild_args(obj: Object) -> Res<(PtDType, PtStorageInfo, Vec<usize>)> {
             class_name,
         }) if module_name == "torch" => PtDType::from_storage_class(&class_name)
             .ok_or_else(|| format!("unsupported storage type torch.{class_name}"))?,
-        other => return Err(format!("unexpected storage type {other:?}")),
+        other => return Err(format!("unexpected storage type {}", describe_opt(&other))),
     };
     let key = match pid.next() {
         Some(Object::Unicode(s)) => s,
-        other => return Err(format!("unexpected storage key {other:?}")),
+        other => return Err(format!("unexpected storage key {}", describe_opt(&other))),
     };
     let _location = pid.next();
     let storage_numel = as_usize(pid.next())?;
@@ -490,15 +1141,56 @@ fn as_usize(o: Option<Object>) -> Res<usize> {
     match o {
         Some(Object::Int(v)) if v >= 0 => Ok(v as usize),
         Some(Object::Long(v)) if v >= 0 => Ok(v as usize),
-        other => Err(format!("expected a non-negative int, got {other:?}")),
+        other => Err(format!("expected a non-negative int, got {}", describe_opt(&other))),
     }
 }
 
 fn as_usize_tuple(o: Option<Object>) -> Res<Vec<usize>> {
     match o {
         Some(Object::Tuple(t)) => t.into_iter().map(|v| as_usize(Some(v))).collect(),
-        other => Err(format!("expected a tuple of ints, got {other:?}")),
+        other => Err(format!("expected a tuple of ints, got {}", describe_opt(&other))),
     }
+}
+
+/// Check a view (`size`, `stride`, `storage_offset`) against a storage of `storage_numel`
+/// elements with checked arithmetic; returns the view's element count. A view with more
+/// elements than its storage (stride 0 / overlapping, as `expand` makes) is refused: copying it
+/// out would multiply the file.
+fn check_view(shape: &[usize], stride: &[usize], offset: usize, storage_numel: usize) -> Res<usize> {
+    let bad = || format!("view (offset {offset}, size {shape:?}, stride {stride:?}) overflows");
+    if shape.len() != stride.len() {
+        return Err(format!(
+            "size {shape:?} and stride {stride:?} differ in rank"
+        ));
+    }
+    let numel = shape
+        .iter()
+        .try_fold(1usize, |a, &n| a.checked_mul(n))
+        .ok_or_else(bad)?;
+    if numel == 0 {
+        return Ok(0);
+    }
+    let mut last = offset;
+    for (&n, &s) in shape.iter().zip(stride) {
+        last = (n - 1)
+            .checked_mul(s)
+            .and_then(|x| last.checked_add(x))
+            .ok_or_else(bad)?;
+    }
+    if last >= storage_numel {
+        return Err(format!(
+            "view (offset {offset}, size {shape:?}, stride {stride:?}) reaches element {last} of a \
+             {storage_numel}-element storage"
+        ));
+    }
+    if numel > storage_numel {
+        return Err(format!(
+            "view (size {shape:?}, stride {stride:?}) has {numel} elements, more than its \
+             {storage_numel}-element storage (an expanded / overlapping view); save it with \
+             `.contiguous()`"
+        ));
+    }
+    Ok(numel)
 }
 
 /// Copy a strided view out of `storage` into row-major bytes.
@@ -509,21 +1201,11 @@ fn gather(
     stride: &[usize],
     offset: usize,
 ) -> Res<Vec<u8>> {
-    let numel: usize = shape.iter().product();
     let storage_numel = storage.len() / elem;
+    // After this every index below is < storage_numel, so no product overflows.
+    let numel = check_view(shape, stride, offset, storage_numel)?;
     if numel == 0 {
         return Ok(Vec::new());
-    }
-    let last = offset
-        + shape
-            .iter()
-            .zip(stride)
-            .map(|(n, s)| (n - 1) * s)
-            .sum::<usize>();
-    if last >= storage_numel {
-        return Err(format!(
-            "view (offset {offset}, size {shape:?}, stride {stride:?}) reaches element {last} of a {storage_numel}-element storage"
-        ));
     }
     let contiguous = {
         let mut expect = 1;

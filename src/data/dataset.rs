@@ -19,6 +19,7 @@ use sha2::{Digest, Sha256};
 
 use super::error::DataError;
 use super::meta::{self, Episode, Feature, Info, Layout};
+use super::paths::Containment;
 use super::table::{field_f64, push_numbers, Leaf, Table};
 use super::video;
 
@@ -31,6 +32,8 @@ pub const TOLERANCE_S: f64 = 1e-4;
 /// statistics); data parquet files and videos are read on demand, one episode at a time.
 pub struct LeRobotDataset {
     root: PathBuf,
+    /// Where the files the metadata names may resolve to (docs/dataset.md, "Paths").
+    contain: Containment,
     info: Info,
     layout: Layout,
     episodes: Vec<Episode>,
@@ -58,6 +61,7 @@ impl LeRobotDataset {
         if !root.is_dir() {
             return Err(DataError::MissingDirectory(root.to_path_buf()));
         }
+        let contain = Containment::new(root)?;
         let (info, layout) = meta::read_info(root)?;
         let cameras: Vec<(String, bool)> = info
             .features
@@ -85,6 +89,7 @@ impl LeRobotDataset {
         }
         Ok(LeRobotDataset {
             root: root.to_path_buf(),
+            contain,
             info,
             layout,
             episodes,
@@ -226,9 +231,19 @@ impl LeRobotDataset {
         }
     }
 
+    /// The episode's data parquet, checked to lie inside the dataset.
+    fn data_file(&self, ep: &Episode) -> Result<PathBuf, DataError> {
+        self.contain.resolve(
+            &self.root,
+            &ep.data_file,
+            &self.root.join("meta/info.json"),
+            "data_path",
+        )
+    }
+
     /// Reads `names` for the rows of `ep` and checks the row count against the episode length.
     fn episode_rows(&self, ep: &Episode, names: &[&str]) -> Result<Vec<Vec<Field>>, DataError> {
-        let path = self.root.join(&ep.data_file);
+        let path = self.data_file(ep)?;
         let table = Table::open(&path, Some(ep.index))?;
         let rows = match self.layout {
             // One file per episode: every row belongs to it.
@@ -255,7 +270,7 @@ impl LeRobotDataset {
         if let Some(ts) = self.timestamps.lock().unwrap().get(&ep.index) {
             return Ok(ts.clone());
         }
-        let path = self.root.join(&ep.data_file);
+        let path = self.data_file(ep)?;
         let fast = if self.feature("timestamp").is_some() {
             let table = Table::open(&path, Some(ep.index))?;
             match self.episode_range(ep, &table)? {
@@ -341,7 +356,13 @@ impl LeRobotDataset {
             .iter()
             .map(|&f| seg.from_timestamp + ts[f])
             .collect();
-        Ok((self.root.join(&seg.file), query))
+        let path = self.contain.resolve(
+            &self.root,
+            &seg.file,
+            &self.root.join("meta/info.json"),
+            "video_path",
+        )?;
+        Ok((path, query))
     }
 
     fn video_frames(
@@ -422,7 +443,7 @@ impl LeRobotDataset {
         camera: &str,
         frame_indices: &[usize],
     ) -> Result<Vec<RgbImage>, DataError> {
-        let path = self.root.join(&ep.data_file);
+        let path = self.data_file(ep)?;
         let table = Table::open(&path, Some(ep.index))?;
         let cells = match self.image_cells_fast(ep, camera, &table)? {
             Some(cells) => cells,
@@ -509,7 +530,10 @@ impl LeRobotDataset {
         let (bytes, src): (&[u8], PathBuf) = match cell {
             ImageCell::Bytes(b) => (b, path.to_path_buf()),
             ImageCell::Path(f) => {
-                let p = self.root.join(f);
+                let what = format!(
+                    "image path of episode {episode} frame {frame} camera {camera:?}"
+                );
+                let p = self.contain.resolve(&self.root, Path::new(f), path, &what)?;
                 read = std::fs::read(&p).map_err(|e| DataError::io(&p, e))?;
                 (&read, p)
             }
@@ -548,7 +572,7 @@ impl LeRobotDataset {
         };
         let ep = self.episode(episode)?;
         let dim = feature.dim();
-        let path = self.root.join(&ep.data_file);
+        let path = self.data_file(ep)?;
         let table = Table::open(&path, Some(ep.index))?;
         if let Some(values) = self.numeric_fast(ep, key, dim, &table)? {
             return Ok((values, dim));

@@ -11,6 +11,7 @@ use serde::de::{MapAccess, Visitor};
 use serde::{Deserialize, Deserializer};
 
 use super::error::DataError;
+use super::paths::check_relative;
 use super::table::{field_f64, field_i64, field_strings, Table};
 
 /// The on-disk layout, from `codebase_version`.
@@ -310,8 +311,12 @@ pub(crate) fn read_v21(
     let chunks_size = info.chunks_size.unwrap_or(1000).max(1);
     let info_path = meta.join("info.json");
     let mut episodes = Vec::new();
+    let mut seen: BTreeMap<usize, usize> = BTreeMap::new();
     for (line, v) in read_jsonl(&ep_path)? {
         let index = usize_of(&v, "episode_index", &ep_path, line)?;
+        if let Some(first) = seen.insert(index, line) {
+            return Err(duplicate_episode(&ep_path, index, &format!("lines {first} and {line}")));
+        }
         let length = usize_of(&v, "length", &ep_path, line)?;
         let ep_tasks = v
             .get("tasks")
@@ -331,6 +336,7 @@ pub(crate) fn read_v21(
             ],
         )
         .map_err(|r| DataError::invalid(&info_path, r))?;
+        check_relative(Path::new(&data_file), &info_path, "data_path")?;
         let mut videos = BTreeMap::new();
         for (key, is_video) in cameras {
             if !is_video {
@@ -351,6 +357,7 @@ pub(crate) fn read_v21(
                 ],
             )
             .map_err(|r| DataError::invalid(&info_path, r))?;
+            check_relative(Path::new(&file), &info_path, "video_path")?;
             videos.insert(
                 key.clone(),
                 VideoSegment {
@@ -379,11 +386,29 @@ pub(crate) fn read_v21(
     Ok((episodes, tasks.into_iter().map(|t| t.1).collect()))
 }
 
-/// All files under `dir` (recursively, directories left out), sorted by path.
+/// `episode_index` listed twice: the episode table is damaged (a merge gone wrong, a copy
+/// appended twice); reading on would silently drop or double an episode.
+fn duplicate_episode(path: &Path, index: usize, at: &str) -> DataError {
+    DataError::invalid(
+        path,
+        format!(
+            "episode_index {index} is listed twice ({at}); every episode must appear once: the \
+             episode table is damaged, re-download the dataset or regenerate its meta/ files"
+        ),
+    )
+}
+
+/// All files under `dir` (recursively, directories left out, each folder listed once even
+/// through symlinks), sorted by path.
 pub(crate) fn files_recursive(dir: &Path) -> Result<Vec<PathBuf>, DataError> {
     let mut out = Vec::new();
     let mut stack = vec![dir.to_path_buf()];
+    // Folders already listed, resolved: a symlink loop (`data/a -> ..`) is listed once.
+    let mut seen = std::collections::HashSet::new();
     while let Some(d) = stack.pop() {
+        if !seen.insert(d.canonicalize().map_err(|e| DataError::io(&d, e))?) {
+            continue;
+        }
         for entry in std::fs::read_dir(&d).map_err(|e| DataError::io(&d, e))? {
             let entry = entry.map_err(|e| DataError::io(&d, e))?;
             let p = entry.path();
@@ -479,9 +504,10 @@ pub(crate) fn read_v30(
     let video_template = info.video_path.as_deref();
 
     let mut episodes = Vec::new();
+    let mut seen: BTreeMap<usize, (&Path, usize)> = BTreeMap::new();
     for file in &files {
         let t = Table::open(file, None)?;
-        for row in t.rows(&name_refs, None)? {
+        for (row_no, row) in (1..).zip(t.rows(&name_refs, None)?) {
             let int = |i: usize| -> Result<usize, DataError> {
                 field_i64(&row[i])
                     .filter(|v| *v >= 0)
@@ -494,6 +520,14 @@ pub(crate) fn read_v30(
                     })
             };
             let index = int(0)?;
+            if let Some((first, first_row)) = seen.insert(index, (file, row_no)) {
+                let at = if first == file.as_path() {
+                    format!("rows {first_row} and {row_no}")
+                } else {
+                    format!("row {first_row} of {} and row {row_no}", first.display())
+                };
+                return Err(duplicate_episode(file, index, &at));
+            }
             let ep_tasks = field_strings(&row[1]).unwrap_or_default();
             let length = int(2)?;
             let data_file = format_template(
@@ -504,6 +538,7 @@ pub(crate) fn read_v30(
                 ],
             )
             .map_err(|r| DataError::invalid(&info_path, r))?;
+            check_relative(Path::new(&data_file), &info_path, "data_path")?;
             let from_index = int(5)?;
             let mut videos = BTreeMap::new();
             for (k, key) in video_keys.iter().enumerate() {
@@ -523,6 +558,7 @@ pub(crate) fn read_v30(
                     ],
                 )
                 .map_err(|r| DataError::invalid(&info_path, r))?;
+                check_relative(Path::new(&vfile), &info_path, "video_path")?;
                 let from_timestamp = field_f64(&row[base + 2]).ok_or_else(|| {
                     DataError::invalid(
                         file,

@@ -6,6 +6,7 @@
 pub mod dataset;
 pub mod error;
 pub mod meta;
+mod paths;
 mod table;
 pub mod video;
 

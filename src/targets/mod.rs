@@ -304,6 +304,21 @@ fn read_manifest(path: &Path) -> Result<Manifest> {
             ),
         });
     }
+    // Files are always named after their episode; anything else (a `../` path, another
+    // episode's file) is a damaged or crafted manifest, and is never joined to the directory.
+    for r in &m.episodes {
+        let want = episode_file_name(r.episode);
+        if r.file != want {
+            return Err(TargetsError::BadManifest {
+                path: path.to_path_buf(),
+                reason: format!(
+                    "episode {} is listed with file {:?}, expected {want:?}; the manifest is \
+                     damaged: re-run extract-targets into a fresh --out directory",
+                    r.episode, r.file
+                ),
+            });
+        }
+    }
     Ok(m)
 }
 
@@ -583,6 +598,9 @@ fn check_episode_file(
     if fi.shape() != [frames] {
         return Err(format!("`frame_index` has shape {:?}", fi.shape()));
     }
+    if fi.dtype() != safetensors::Dtype::I64 {
+        return Err(format!("`frame_index` is {:?}, expected I64", fi.dtype()));
+    }
     Ok(())
 }
 
@@ -675,8 +693,15 @@ impl Targets {
             .ok_or_else(|| bad("frame_index"))?
             .to_vec1::<i64>()?
             .into_iter()
-            .map(|i| i as usize)
-            .collect();
+            .map(|i| usize::try_from(i).ok().filter(|&i| i < rec.length))
+            .collect::<Option<Vec<usize>>>()
+            .ok_or_else(|| TargetsError::BadEpisodeFile {
+                path: path.clone(),
+                reason: format!(
+                    "`frame_index` holds a value outside the episode's 0..{} frames",
+                    rec.length
+                ),
+            })?;
         Ok(EpisodeTargets {
             frame_index,
             targets,
