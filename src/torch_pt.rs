@@ -600,7 +600,7 @@ impl<'a> Unpickler<'a> {
     }
 
     /// Run to STOP; the object left on the stack.
-    fn run(mut self) -> Res<Object> {
+    fn run(&mut self) -> Res<Object> {
         loop {
             let at = self.pos;
             let op = self.u8()?;
@@ -1807,6 +1807,42 @@ mod tests {
             panic!("one")
         };
         assert_eq!(get(one, "w"), &PtValue::Tensor(small.clone()));
+    }
+
+    /// The unpickler's budget leaves real files at least 4× headroom: the committed FastWAM
+    /// checkpoint (a nested state dict) and a text cache cost far less per pickle byte than
+    /// [`limits::OBJECT_BYTES_PER_PICKLE_BYTE`].
+    #[test]
+    fn real_pickles_fit_the_budget_with_headroom() {
+        let root = Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures");
+        let cache = std::fs::read_dir(root.join("umt5/cache"))
+            .unwrap()
+            .map(|e| e.unwrap().path())
+            .find(|p| p.extension().is_some_and(|x| x == "pt"))
+            .unwrap();
+        for p in [root.join("fastwam/checkpoint_tiny.pt"), cache] {
+            let f = std::fs::File::open(&p).unwrap();
+            let mut zip = zip::ZipArchive::new(f).unwrap();
+            let name = (0..zip.len())
+                .map(|i| zip.by_index(i).unwrap().name().to_string())
+                .find(|n| n.ends_with("data.pkl"))
+                .unwrap();
+            let pkl = read_record(&mut zip, &name, 1 << 26, "test").unwrap();
+            let mut u = Unpickler::new(&pkl);
+            u.run().unwrap();
+            let (used, budget) = (u.used, u.budget);
+            let per_byte = used as f64 / pkl.len() as f64;
+            eprintln!(
+                "{}: {} pickle bytes, {used} object bytes ({per_byte:.1}/byte), budget {budget}",
+                p.display(),
+                pkl.len()
+            );
+            assert!(
+                per_byte * 4.0 < limits::OBJECT_BYTES_PER_PICKLE_BYTE as f64,
+                "{}: {per_byte:.1} object bytes per pickle byte",
+                p.display()
+            );
+        }
     }
 
     /// Past 4 GiB the offsets move into zip64 extra fields: an archive written 4 GiB into a

@@ -412,7 +412,10 @@ impl LeRobotDataset {
                     return Ok(None);
                 };
                 let start = ep.from_index - first;
-                start..start + ep.length
+                let Some(end) = start.checked_add(ep.length) else {
+                    return Ok(None);
+                };
+                start..end
             }
         };
         if range.end > table.num_rows()
@@ -578,7 +581,8 @@ impl LeRobotDataset {
             return Ok((values, dim));
         }
         let rows = self.episode_rows(ep, &[key])?;
-        let mut values = Vec::with_capacity(rows.len() * dim);
+        // Sized by rows actually read; `dim` comes from info.json.
+        let mut values = Vec::with_capacity(rows.len().saturating_mul(dim).min(1 << 24));
         for (i, r) in rows.iter().enumerate() {
             let before = values.len();
             if !push_numbers(&r[0], &mut values) || values.len() - before != dim {

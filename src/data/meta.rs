@@ -23,6 +23,13 @@ pub enum Layout {
     V30,
 }
 
+/// Most frames an episode may declare (about 93 hours at 30 fps): a larger `length` is a
+/// damaged episode table, refused before anything is sized by it.
+pub const MAX_EPISODE_FRAMES: usize = 10_000_000;
+
+/// Most scalars one frame of a feature may declare (`prod(shape)`; a 4K RGB image is 25 M).
+pub const MAX_FEATURE_ELEMENTS: usize = 1 << 28;
+
 /// One feature of `info.json`.
 #[derive(Debug, Clone, Deserialize)]
 pub struct Feature {
@@ -153,6 +160,19 @@ pub(crate) fn read_info(root: &Path) -> Result<(Info, Layout), DataError> {
         line: None,
         source: e,
     })?;
+    for (key, f) in &info.features.0 {
+        let n = f.shape.iter().try_fold(1usize, |a, &d| a.checked_mul(d));
+        if n.is_none_or(|n| n > MAX_FEATURE_ELEMENTS) {
+            return Err(DataError::invalid(
+                &path,
+                format!(
+                    "feature {key:?} has shape {:?}, more than {MAX_FEATURE_ELEMENTS} values per \
+                     frame; the info.json is damaged",
+                    f.shape
+                ),
+            ));
+        }
+    }
     if !(info.fps.is_finite() && info.fps > 0.0) {
         return Err(DataError::invalid(
             &path,
@@ -318,6 +338,7 @@ pub(crate) fn read_v21(
             return Err(duplicate_episode(&ep_path, index, &format!("lines {first} and {line}")));
         }
         let length = usize_of(&v, "length", &ep_path, line)?;
+        check_length(&ep_path, index, length)?;
         let ep_tasks = v
             .get("tasks")
             .and_then(|t| t.as_array())
@@ -384,6 +405,19 @@ pub(crate) fn read_v21(
         acc += e.length;
     }
     Ok((episodes, tasks.into_iter().map(|t| t.1).collect()))
+}
+
+fn check_length(path: &Path, index: usize, length: usize) -> Result<(), DataError> {
+    if length > MAX_EPISODE_FRAMES {
+        return Err(DataError::invalid(
+            path,
+            format!(
+                "episode {index} declares length {length}, more than {MAX_EPISODE_FRAMES} frames; \
+                 the episode table is damaged, re-download the dataset"
+            ),
+        ));
+    }
+    Ok(())
 }
 
 /// `episode_index` listed twice: the episode table is damaged (a merge gone wrong, a copy
@@ -530,6 +564,7 @@ pub(crate) fn read_v30(
             }
             let ep_tasks = field_strings(&row[1]).unwrap_or_default();
             let length = int(2)?;
+            check_length(file, index, length)?;
             let data_file = format_template(
                 &info.data_path,
                 &[

@@ -174,6 +174,11 @@ pub fn child(path: &Path) {
         Ok(_) => println!("CHILD read_pt: ok"),
         Err(e) => println!("CHILD read_pt error: {e}"),
     }
+    // What `predict` / `export` call: the error names the file.
+    match robust_wam::wam::fastwam::checkpoint::read_checkpoint(path) {
+        Ok(_) => println!("CHILD read_checkpoint: ok"),
+        Err(e) => println!("CHILD read_checkpoint error: {e}"),
+    }
 }
 
 /// Write `bytes` to a temp `.pt`, run the child under the memory limit, assert it ended
@@ -188,7 +193,7 @@ fn refused_in_child(name: &str, bytes: &[u8], needle: &str) -> String {
         "{name}: the child probe died (abort / out of memory / panic):\n{}",
         r.output
     );
-    for reader in ["read_pt_value", "read_pt"] {
+    for reader in ["read_pt_value", "read_pt", "read_checkpoint"] {
         let line = r
             .output
             .lines()
@@ -199,6 +204,8 @@ fn refused_in_child(name: &str, bytes: &[u8], needle: &str) -> String {
             "{name}: {reader}: expected an error containing {needle:?}, got: {line}"
         );
     }
+    let ck = r.output.lines().find(|l| l.starts_with("CHILD read_checkpoint")).unwrap();
+    assert!(ck.contains(&p.display().to_string()), "{name}: the file is named: {ck}");
     assert!(r.elapsed.as_secs() < 60, "{name}: took {:?}", r.elapsed);
     r.output
 }
