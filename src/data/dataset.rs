@@ -474,7 +474,19 @@ impl LeRobotDataset {
                 out.push(img.clone());
                 continue;
             }
-            let img = self.decode_image(&path, ep.index, f, camera, &cells[f])?;
+            let cell = cells.get(f).ok_or_else(|| {
+                DataError::invalid(
+                    &path,
+                    format!(
+                        "episode {} has {} image cells for camera {camera:?}, fewer than its \
+                         length {}; the data and meta/ files disagree",
+                        ep.index,
+                        cells.len(),
+                        ep.length
+                    ),
+                )
+            })?;
+            let img = self.decode_image(&path, ep.index, f, camera, cell)?;
             decoded.insert(f, img.clone());
             out.push(img);
         }
@@ -683,6 +695,10 @@ impl LeRobotDataset {
                 h.update(rel.as_bytes());
                 h.update(b"\0");
                 if hash_contents {
+                    // Read only what lies in the dataset (a `meta/x -> /dev/zero` link is not).
+                    let path = self
+                        .contain
+                        .resolve(&self.root, Path::new(&rel), &path, "file")?;
                     let bytes = std::fs::read(&path).map_err(|e| DataError::io(&path, e))?;
                     h.update(Sha256::digest(&bytes));
                 } else {
