@@ -127,28 +127,29 @@ fn edit_leaf(rng: &mut StdRng, v: &mut serde_json::Value) -> String {
         json!("{episode_index:999999999d}"),
         json!([u64::MAX, u64::MAX]),
     ];
-    // Walk down a random path to a leaf (or stop early and replace a container).
-    let mut cur = v;
-    let mut path = String::new();
+    // Walk down a random path to a leaf (or stop early and replace a container), as a JSON
+    // pointer.
+    let mut cur: &Value = v;
+    let mut ptr = String::new();
     for _ in 0..6 {
-        let next = match cur {
+        match cur {
             Value::Object(m) if !m.is_empty() && rng.gen_bool(0.8) => {
-                let k = m.keys().nth(rng.gen_range(0..m.len())).unwrap().clone();
-                path.push_str(&format!(".{k}"));
-                m.get_mut(&k).unwrap()
+                let (k, next) = m.iter().nth(rng.gen_range(0..m.len())).unwrap();
+                ptr.push('/');
+                ptr.push_str(&k.replace('~', "~0").replace('/', "~1"));
+                cur = next;
             }
             Value::Array(a) if !a.is_empty() && rng.gen_bool(0.8) => {
                 let i = rng.gen_range(0..a.len());
-                path.push_str(&format!("[{i}]"));
-                &mut a[i]
+                ptr.push_str(&format!("/{i}"));
+                cur = &a[i];
             }
             _ => break,
-        };
-        cur = next;
+        }
     }
     let h = hostile[rng.gen_range(0..hostile.len())].clone();
-    let d = format!("{path} = {h}");
-    *cur = h;
+    let d = format!("{ptr} = {h}");
+    *v.pointer_mut(&ptr).expect("the walked path") = h;
     d
 }
 
@@ -232,7 +233,7 @@ fn pt_seeds() -> Vec<Vec<u8>> {
         views,
         archive(
             &one_tensor_pickle("w", "0", 6, &[3, 2], &[1, 3]),
-            &[("0", &a.data)],
+            &[("0", a.data.as_slice())],
             None,
         ),
     ]
@@ -391,8 +392,7 @@ fn run(which: &str) {
     let last_case = r
         .output
         .lines()
-        .filter(|l| l.starts_with("case "))
-        .last()
+        .rfind(|l| l.starts_with("case "))
         .unwrap_or("none")
         .to_string();
     assert!(

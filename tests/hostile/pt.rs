@@ -78,9 +78,9 @@ pub fn zip_of(records: &[(&str, &[u8])], declare: Option<(&str, u64)>) -> Vec<u8
 /// A torch.save-shaped archive (`a/data.pkl`, `a/byteorder`, then `a/data/<key>` records).
 pub fn archive(pickle: &[u8], storages: &[(&str, &[u8])], declare: Option<(&str, u64)>) -> Vec<u8> {
     let names: Vec<String> = storages.iter().map(|(k, _)| format!("a/data/{k}")).collect();
-    let mut records: Vec<(&str, &[u8])> = vec![("a/data.pkl", pickle), ("a/byteorder", b"little")];
+    let mut records: Vec<(&str, &[u8])> = vec![("a/data.pkl", pickle), ("a/byteorder", &b"little"[..])];
     for ((_, d), n) in storages.iter().zip(&names) {
-        records.push((n.as_str(), d));
+        records.push((n.as_str(), *d));
     }
     zip_of(&records, declare)
 }
@@ -215,11 +215,11 @@ fn zip_member_declaring_1_tib_is_refused_without_allocating_it() {
     let pickle = one_tensor_pickle("w", "0", 2, &[2], &[1]);
     let data = [0u8; 8];
     // The storage record declares 1 TiB.
-    let f = archive(&pickle, &[("0", &data)], Some(("a/data/0", 1 << 40)));
+    let f = archive(&pickle, &[("0", &data[..])], Some(("a/data/0", 1 << 40)));
     assert!(f.len() < 1024, "{} bytes", f.len());
     refused_in_child("tib_storage.pt", &f, "declares 1099511627776 bytes");
     // data.pkl itself declares 1 TiB.
-    let f = archive(&pickle, &[("0", &data)], Some(("a/data.pkl", 1 << 40)));
+    let f = archive(&pickle, &[("0", &data[..])], Some(("a/data.pkl", 1 << 40)));
     refused_in_child("tib_pickle.pt", &f, "record a/data.pkl declares 1099511627776 bytes");
 }
 
@@ -227,7 +227,7 @@ fn zip_member_declaring_1_tib_is_refused_without_allocating_it() {
 fn storage_larger_than_the_file_is_refused_before_reading() {
     // The pickle says the storage has 2^40 floats; the record holds 8 bytes.
     let pickle = one_tensor_pickle("w", "0", 1 << 40, &[2], &[1]);
-    let f = archive(&pickle, &[("0", &[0u8; 8])], None);
+    let f = archive(&pickle, &[("0", &[0u8; 8][..])], None);
     refused_in_child("big_storage.pt", &f, "but the whole file is");
 }
 
@@ -261,7 +261,7 @@ fn overflowing_stride_is_an_error_not_a_panic() {
         (vec![2], vec![-1], "non-negative"),
     ] {
         let pickle = one_tensor_pickle("w", "0", 4, &shape, &stride);
-        let f = archive(&pickle, &[("0", &data)], None);
+        let f = archive(&pickle, &[("0", &data[..])], None);
         let out = refused_in_child("stride.pt", &f, needle);
         assert!(out.contains("\"w\""), "the entry is named: {out}");
     }
@@ -284,7 +284,7 @@ fn globals_outside_the_allow_list_are_refused_by_name() {
         .op(b"u")
         .op(b"u")
         .stop();
-    let f = archive(&pickle, &[("0", &[0u8; 4])], None);
+    let f = archive(&pickle, &[("0", &[0u8; 4][..])], None);
     refused_in_child("global.pt", &f, "refusing the global `os.system`");
     // And a custom class where a tensor would be.
     let pickle = Pk::new()
@@ -336,7 +336,7 @@ fn valid_archives_still_read() {
         .tensor("0", 4, 0, &[2, 2], &[1, 2])
         .op(b"u")
         .stop();
-    std::fs::write(&p, archive(&pickle, &[("0", &t.data)], None)).unwrap();
+    std::fs::write(&p, archive(&pickle, &[("0", t.data.as_slice())], None)).unwrap();
     let a = read_pt(&p).unwrap();
     assert_eq!(a.get("a").unwrap().0, &t);
     let b: Vec<f32> = a
