@@ -223,7 +223,7 @@ fn open(path: &Path) -> Res<Opened> {
             if f.compression() != zip::CompressionMethod::Stored {
                 return Err(format!(
                     "zip entry {:?} is compressed ({:?}); torch.save stores records uncompressed",
-                    f.name().unwrap_or("?"),
+                    f.name().map(|n| n.to_string()).unwrap_or_default(),
                     f.compression()
                 ));
             }
@@ -239,7 +239,12 @@ fn open(path: &Path) -> Res<Opened> {
         .clone();
     let prefix = pkl.strip_suffix("data.pkl").unwrap_or("").to_string();
     if records.iter().any(|r| *r == format!("{prefix}byteorder")) {
-        let order = read_record(&mut zip, &format!("{prefix}byteorder"), 16, "a byte order name")?;
+        let order = read_record(
+            &mut zip,
+            &format!("{prefix}byteorder"),
+            16,
+            "a byte order name",
+        )?;
         if order != b"little" {
             return Err(format!(
                 "byteorder {:?} is not supported (only little-endian)",
@@ -456,7 +461,13 @@ impl<'a> Unpickler<'a> {
     }
 
     /// A container over `children`: only its own node is new memory.
-    fn push_parent(&mut self, at: usize, obj: Object, children_cost: usize, depth: usize) -> Res<()> {
+    fn push_parent(
+        &mut self,
+        at: usize,
+        obj: Object,
+        children_cost: usize,
+        depth: usize,
+    ) -> Res<()> {
         self.push(
             at,
             Item {
@@ -914,7 +925,12 @@ pub fn read_pt(path: &Path) -> Res<PtArchive> {
     } = open(path)?;
     let entries = match obj {
         Object::Dict(d) => d,
-        other => return Err(format!("data.pkl is not a dict of tensors: {}", describe(&other))),
+        other => {
+            return Err(format!(
+                "data.pkl is not a dict of tensors: {}",
+                describe(&other)
+            ))
+        }
     };
     let mut pending = Vec::with_capacity(entries.len());
     for (k, v) in entries {
@@ -1077,22 +1093,40 @@ fn rebuild_args(obj: Object) -> Res<(PtDType, PtStorageInfo, Vec<usize>)> {
                 Object::Tuple(t) if !t.is_empty() => {
                     rebuild_args(t.into_iter().next().expect("non-empty"))
                 }
-                other => Err(format!("unexpected _rebuild_parameter arguments {}", describe(&other))),
+                other => Err(format!(
+                    "unexpected _rebuild_parameter arguments {}",
+                    describe(&other)
+                )),
             };
         }
         Object::Class {
             module_name,
             class_name,
         } if module_name == "torch._utils" && class_name == "_rebuild_tensor_v2" => {}
-        other => return Err(format!("unsupported tensor constructor {}", describe(&other))),
+        other => {
+            return Err(format!(
+                "unsupported tensor constructor {}",
+                describe(&other)
+            ))
+        }
     }
     let mut args = match args {
         Object::Tuple(t) if t.len() >= 4 => t.into_iter(),
-        other => return Err(format!("unexpected _rebuild_tensor_v2 arguments {}", describe(&other))),
+        other => {
+            return Err(format!(
+                "unexpected _rebuild_tensor_v2 arguments {}",
+                describe(&other)
+            ))
+        }
     };
     let pid = match args.next() {
         Some(Object::PersistentLoad(p)) => *p,
-        other => return Err(format!("storage is not a persistent id: {}", describe_opt(&other))),
+        other => {
+            return Err(format!(
+                "storage is not a persistent id: {}",
+                describe_opt(&other)
+            ))
+        }
     };
     let offset = as_usize(args.next())?;
     let shape = as_usize_tuple(args.next())?;
@@ -1141,14 +1175,20 @@ fn as_usize(o: Option<Object>) -> Res<usize> {
     match o {
         Some(Object::Int(v)) if v >= 0 => Ok(v as usize),
         Some(Object::Long(v)) if v >= 0 => Ok(v as usize),
-        other => Err(format!("expected a non-negative int, got {}", describe_opt(&other))),
+        other => Err(format!(
+            "expected a non-negative int, got {}",
+            describe_opt(&other)
+        )),
     }
 }
 
 fn as_usize_tuple(o: Option<Object>) -> Res<Vec<usize>> {
     match o {
         Some(Object::Tuple(t)) => t.into_iter().map(|v| as_usize(Some(v))).collect(),
-        other => Err(format!("expected a tuple of ints, got {}", describe_opt(&other))),
+        other => Err(format!(
+            "expected a tuple of ints, got {}",
+            describe_opt(&other)
+        )),
     }
 }
 
@@ -1156,7 +1196,12 @@ fn as_usize_tuple(o: Option<Object>) -> Res<Vec<usize>> {
 /// elements with checked arithmetic; returns the view's element count. A view with more
 /// elements than its storage (stride 0 / overlapping, as `expand` makes) is refused: copying it
 /// out would multiply the file.
-fn check_view(shape: &[usize], stride: &[usize], offset: usize, storage_numel: usize) -> Res<usize> {
+fn check_view(
+    shape: &[usize],
+    stride: &[usize],
+    offset: usize,
+    storage_numel: usize,
+) -> Res<usize> {
     let bad = || format!("view (offset {offset}, size {shape:?}, stride {stride:?}) overflows");
     if shape.len() != stride.len() {
         return Err(format!(

@@ -545,10 +545,11 @@ impl LeRobotDataset {
         let (bytes, src): (&[u8], PathBuf) = match cell {
             ImageCell::Bytes(b) => (b, path.to_path_buf()),
             ImageCell::Path(f) => {
-                let what = format!(
-                    "image path of episode {episode} frame {frame} camera {camera:?}"
-                );
-                let p = self.contain.resolve(&self.root, Path::new(f), path, &what)?;
+                let what =
+                    format!("image path of episode {episode} frame {frame} camera {camera:?}");
+                let p = self
+                    .contain
+                    .resolve(&self.root, Path::new(f), path, &what)?;
                 read = std::fs::read(&p).map_err(|e| DataError::io(&p, e))?;
                 (&read, p)
             }

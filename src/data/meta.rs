@@ -335,7 +335,11 @@ pub(crate) fn read_v21(
     for (line, v) in read_jsonl(&ep_path)? {
         let index = usize_of(&v, "episode_index", &ep_path, line)?;
         if let Some(first) = seen.insert(index, line) {
-            return Err(duplicate_episode(&ep_path, index, &format!("lines {first} and {line}")));
+            return Err(duplicate_episode(
+                &ep_path,
+                index,
+                &format!("lines {first} and {line}"),
+            ));
         }
         let length = usize_of(&v, "length", &ep_path, line)?;
         check_length(&ep_path, index, length)?;

@@ -24,7 +24,8 @@ fn copy(name: &str) -> (tempfile::TempDir, PathBuf) {
 
 fn set_info(root: &Path, key: &str, value: &str) {
     let p = root.join("meta/info.json");
-    let mut v: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(&p).unwrap()).unwrap();
+    let mut v: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(&p).unwrap()).unwrap();
     v[key] = serde_json::Value::String(value.into());
     std::fs::write(&p, serde_json::to_string_pretty(&v).unwrap()).unwrap();
 }
@@ -45,13 +46,21 @@ fn templates_leaving_the_root_are_refused() {
             "mw-v21-video",
             "data/../../outside/episode_{episode_index:06d}.parquet",
         ),
-        ("data_path", "mw-v21-video", "ABS/episode_{episode_index:06d}.parquet"),
+        (
+            "data_path",
+            "mw-v21-video",
+            "ABS/episode_{episode_index:06d}.parquet",
+        ),
         (
             "video_path",
             "mw-v21-video",
             "../outside/{video_key}/episode_{episode_index:06d}.mp4",
         ),
-        ("data_path", "mw-v30-video", "../outside/file-{file_index:03d}.parquet"),
+        (
+            "data_path",
+            "mw-v30-video",
+            "../outside/file-{file_index:03d}.parquet",
+        ),
         (
             "video_path",
             "mw-v30-video",

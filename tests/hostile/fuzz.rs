@@ -229,7 +229,12 @@ fn pt_seeds() -> Vec<Vec<u8>> {
     };
     let views = std::fs::read(crate::common::fixture("fastwam", "offset_views.pt")).unwrap();
     vec![
-        torch_save_bytes(&[("a", &a), ("mask", &b), ("c", &c)], "seed", &"3".repeat(40)).unwrap(),
+        torch_save_bytes(
+            &[("a", &a), ("mask", &b), ("c", &c)],
+            "seed",
+            &"3".repeat(40),
+        )
+        .unwrap(),
         views,
         archive(
             &one_tensor_pickle("w", "0", 6, &[3, 2], &[1, 3]),
@@ -254,15 +259,20 @@ fn fuzz_pt(cases: usize) {
         } else {
             // Mutate one record (mostly data.pkl) and re-zip with good CRCs.
             let mut recs = unzip(seed);
-            let pkl = recs.iter().position(|(n, _)| n.ends_with("data.pkl")).unwrap();
+            let pkl = recs
+                .iter()
+                .position(|(n, _)| n.ends_with("data.pkl"))
+                .unwrap();
             let r = if rng.gen_bool(0.8) {
                 pkl
             } else {
                 rng.gen_range(0..recs.len())
             };
             let w = mutate(&mut rng, &mut recs[r].1, false);
-            let refs: Vec<(&str, &[u8])> =
-                recs.iter().map(|(n, b)| (n.as_str(), b.as_slice())).collect();
+            let refs: Vec<(&str, &[u8])> = recs
+                .iter()
+                .map(|(n, b)| (n.as_str(), b.as_slice()))
+                .collect();
             (zip_of(&refs, None), format!("{}: {w}", recs[r].0))
         };
         std::fs::write(&p, &bytes).unwrap();
@@ -310,7 +320,8 @@ fn read_dataset(root: &Path) -> Result<(), String> {
             ds.column_f32(e, &k).map_err(|e| e.to_string())?;
         }
         for c in ds.camera_keys() {
-            ds.video_timestamps(e, &c, &[0]).map_err(|e| e.to_string())?;
+            ds.video_timestamps(e, &c, &[0])
+                .map_err(|e| e.to_string())?;
         }
     }
     Ok(())
@@ -342,7 +353,9 @@ fn fuzz_dataset(cases: usize) {
         ),
     ] {
         let root = tmp.path().join(name);
-        let src = Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/datasets").join(name);
+        let src = Path::new(env!("CARGO_MANIFEST_DIR"))
+            .join("tests/fixtures/datasets")
+            .join(name);
         // Only what the reader touches (videos are addressed, not decoded).
         for sub in ["meta", "data"] {
             crate::common::copy_dir(&src.join(sub), &root.join(sub)).unwrap();
@@ -351,7 +364,10 @@ fn fuzz_dataset(cases: usize) {
             targets.push((root.clone(), root.join(f)));
         }
     }
-    let originals: Vec<Vec<u8>> = targets.iter().map(|(_, f)| std::fs::read(f).unwrap()).collect();
+    let originals: Vec<Vec<u8>> = targets
+        .iter()
+        .map(|(_, f)| std::fs::read(f).unwrap())
+        .collect();
     for (root, _) in &targets {
         read_dataset(root).unwrap();
     }
@@ -360,7 +376,9 @@ fn fuzz_dataset(cases: usize) {
     for i in 0..cases {
         let k = rng.gen_range(0..targets.len());
         let (root, file) = &targets[k];
-        let json = file.extension().is_some_and(|e| e == "json" || e == "jsonl");
+        let json = file
+            .extension()
+            .is_some_and(|e| e == "json" || e == "jsonl");
         let mut b = originals[k].clone();
         let w = mutate(&mut rng, &mut b, json);
         std::fs::write(file, &b).unwrap();
@@ -401,8 +419,16 @@ fn run(which: &str) {
          {last_case}\n{}",
         tail(&r.output)
     );
-    let panics: Vec<&str> = r.output.lines().filter(|l| l.starts_with("PANIC")).collect();
-    assert!(panics.is_empty(), "fuzz {which}: panics:\n{}", panics.join("\n"));
+    let panics: Vec<&str> = r
+        .output
+        .lines()
+        .filter(|l| l.starts_with("PANIC"))
+        .collect();
+    assert!(
+        panics.is_empty(),
+        "fuzz {which}: panics:\n{}",
+        panics.join("\n")
+    );
     let done = r
         .output
         .lines()

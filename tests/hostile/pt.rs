@@ -77,8 +77,12 @@ pub fn zip_of(records: &[(&str, &[u8])], declare: Option<(&str, u64)>) -> Vec<u8
 
 /// A torch.save-shaped archive (`a/data.pkl`, `a/byteorder`, then `a/data/<key>` records).
 pub fn archive(pickle: &[u8], storages: &[(&str, &[u8])], declare: Option<(&str, u64)>) -> Vec<u8> {
-    let names: Vec<String> = storages.iter().map(|(k, _)| format!("a/data/{k}")).collect();
-    let mut records: Vec<(&str, &[u8])> = vec![("a/data.pkl", pickle), ("a/byteorder", &b"little"[..])];
+    let names: Vec<String> = storages
+        .iter()
+        .map(|(k, _)| format!("a/data/{k}"))
+        .collect();
+    let mut records: Vec<(&str, &[u8])> =
+        vec![("a/data.pkl", pickle), ("a/byteorder", &b"little"[..])];
     for ((_, d), n) in storages.iter().zip(&names) {
         records.push((n.as_str(), *d));
     }
@@ -141,7 +145,13 @@ impl Pk {
 }
 
 /// `{name: tensor}` over one storage `key`.
-pub fn one_tensor_pickle(name: &str, key: &str, numel: i64, shape: &[i64], stride: &[i64]) -> Vec<u8> {
+pub fn one_tensor_pickle(
+    name: &str,
+    key: &str,
+    numel: i64,
+    shape: &[i64],
+    stride: &[i64],
+) -> Vec<u8> {
     Pk::new()
         .op(b"}(")
         .str(name)
@@ -204,8 +214,15 @@ fn refused_in_child(name: &str, bytes: &[u8], needle: &str) -> String {
             "{name}: {reader}: expected an error containing {needle:?}, got: {line}"
         );
     }
-    let ck = r.output.lines().find(|l| l.starts_with("CHILD read_checkpoint")).unwrap();
-    assert!(ck.contains(&p.display().to_string()), "{name}: the file is named: {ck}");
+    let ck = r
+        .output
+        .lines()
+        .find(|l| l.starts_with("CHILD read_checkpoint"))
+        .unwrap();
+    assert!(
+        ck.contains(&p.display().to_string()),
+        "{name}: the file is named: {ck}"
+    );
     assert!(r.elapsed.as_secs() < 60, "{name}: took {:?}", r.elapsed);
     r.output
 }
@@ -220,7 +237,11 @@ fn zip_member_declaring_1_tib_is_refused_without_allocating_it() {
     refused_in_child("tib_storage.pt", &f, "declares 1099511627776 bytes");
     // data.pkl itself declares 1 TiB.
     let f = archive(&pickle, &[("0", &data[..])], Some(("a/data.pkl", 1 << 40)));
-    refused_in_child("tib_pickle.pt", &f, "record a/data.pkl declares 1099511627776 bytes");
+    refused_in_child(
+        "tib_pickle.pt",
+        &f,
+        "record a/data.pkl declares 1099511627776 bytes",
+    );
 }
 
 #[test]
@@ -324,7 +345,11 @@ fn valid_archives_still_read() {
     };
     let dir = tempfile::tempdir().unwrap();
     let p = dir.path().join("ok.pt");
-    std::fs::write(&p, torch_save_bytes(&[("w", &t)], "ok", &"1".repeat(40)).unwrap()).unwrap();
+    std::fs::write(
+        &p,
+        torch_save_bytes(&[("w", &t)], "ok", &"1".repeat(40)).unwrap(),
+    )
+    .unwrap();
     assert_eq!(read_pt(&p).unwrap().get("w").unwrap().0, &t);
 
     // Two views of one storage (tied weights), the second transposed.

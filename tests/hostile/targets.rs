@@ -5,8 +5,8 @@ use std::path::{Path, PathBuf};
 
 use candle_core::{Device, Tensor};
 use robust_wam::targets::{
-    episode_file_name, DatasetProvenance, Provenance, StorageDtype, TargetsWriter,
-    TeacherProvenance, Targets, TARGET_KIND,
+    episode_file_name, DatasetProvenance, Provenance, StorageDtype, Targets, TargetsWriter,
+    TeacherProvenance, TARGET_KIND,
 };
 
 /// A finished targets directory with two episodes (d_z 4, 2 cameras, stride 1).
@@ -62,10 +62,18 @@ fn manifest_file_outside_the_directory_is_refused() {
     let dir = targets_dir(tmp.path());
     read_all(&dir).unwrap();
     // A copy of episode 0 outside, and the manifest pointing there.
-    std::fs::copy(dir.join(episode_file_name(0)), tmp.path().join("x.safetensors")).unwrap();
+    std::fs::copy(
+        dir.join(episode_file_name(0)),
+        tmp.path().join("x.safetensors"),
+    )
+    .unwrap();
     let m = dir.join("manifest.json");
     let text = std::fs::read_to_string(&m).unwrap();
-    for bad in ["../x.safetensors", "/etc/passwd", "episodes/episode_000001.safetensors"] {
+    for bad in [
+        "../x.safetensors",
+        "/etc/passwd",
+        "episodes/episode_000001.safetensors",
+    ] {
         let t = text.replacen("episodes/episode_000000.safetensors", bad, 1);
         std::fs::write(&m, &t).unwrap();
         let msg = read_all(&dir).unwrap_err();
