@@ -11,6 +11,7 @@ use serde::de::{MapAccess, Visitor};
 use serde::{Deserialize, Deserializer};
 
 use super::error::DataError;
+use super::paths::check_relative;
 use super::table::{field_f64, field_i64, field_strings, Table};
 
 /// The on-disk layout, from `codebase_version`.
@@ -21,6 +22,13 @@ pub enum Layout {
     /// Episodes packed into chunked files; episode table in parquet (lerobot ≥ 0.4).
     V30,
 }
+
+/// Most frames an episode may declare (about 93 hours at 30 fps): a larger `length` is a
+/// damaged episode table, refused before anything is sized by it.
+pub const MAX_EPISODE_FRAMES: usize = 10_000_000;
+
+/// Most scalars one frame of a feature may declare (`prod(shape)`; a 4K RGB image is 25 M).
+pub const MAX_FEATURE_ELEMENTS: usize = 1 << 28;
 
 /// One feature of `info.json`.
 #[derive(Debug, Clone, Deserialize)]
@@ -152,6 +160,19 @@ pub(crate) fn read_info(root: &Path) -> Result<(Info, Layout), DataError> {
         line: None,
         source: e,
     })?;
+    for (key, f) in &info.features.0 {
+        let n = f.shape.iter().try_fold(1usize, |a, &d| a.checked_mul(d));
+        if n.is_none_or(|n| n > MAX_FEATURE_ELEMENTS) {
+            return Err(DataError::invalid(
+                &path,
+                format!(
+                    "feature {key:?} has shape {:?}, more than {MAX_FEATURE_ELEMENTS} values per \
+                     frame; the info.json is damaged",
+                    f.shape
+                ),
+            ));
+        }
+    }
     if !(info.fps.is_finite() && info.fps > 0.0) {
         return Err(DataError::invalid(
             &path,
@@ -310,9 +331,18 @@ pub(crate) fn read_v21(
     let chunks_size = info.chunks_size.unwrap_or(1000).max(1);
     let info_path = meta.join("info.json");
     let mut episodes = Vec::new();
+    let mut seen: BTreeMap<usize, usize> = BTreeMap::new();
     for (line, v) in read_jsonl(&ep_path)? {
         let index = usize_of(&v, "episode_index", &ep_path, line)?;
+        if let Some(first) = seen.insert(index, line) {
+            return Err(duplicate_episode(
+                &ep_path,
+                index,
+                &format!("lines {first} and {line}"),
+            ));
+        }
         let length = usize_of(&v, "length", &ep_path, line)?;
+        check_length(&ep_path, index, length)?;
         let ep_tasks = v
             .get("tasks")
             .and_then(|t| t.as_array())
@@ -331,6 +361,7 @@ pub(crate) fn read_v21(
             ],
         )
         .map_err(|r| DataError::invalid(&info_path, r))?;
+        check_relative(Path::new(&data_file), &info_path, "data_path")?;
         let mut videos = BTreeMap::new();
         for (key, is_video) in cameras {
             if !is_video {
@@ -351,6 +382,7 @@ pub(crate) fn read_v21(
                 ],
             )
             .map_err(|r| DataError::invalid(&info_path, r))?;
+            check_relative(Path::new(&file), &info_path, "video_path")?;
             videos.insert(
                 key.clone(),
                 VideoSegment {
@@ -379,11 +411,42 @@ pub(crate) fn read_v21(
     Ok((episodes, tasks.into_iter().map(|t| t.1).collect()))
 }
 
-/// All files under `dir` (recursively, directories left out), sorted by path.
+fn check_length(path: &Path, index: usize, length: usize) -> Result<(), DataError> {
+    if length > MAX_EPISODE_FRAMES {
+        return Err(DataError::invalid(
+            path,
+            format!(
+                "episode {index} declares length {length}, more than {MAX_EPISODE_FRAMES} frames; \
+                 the episode table is damaged, re-download the dataset"
+            ),
+        ));
+    }
+    Ok(())
+}
+
+/// `episode_index` listed twice: the episode table is damaged (a merge gone wrong, a copy
+/// appended twice); reading on would silently drop or double an episode.
+fn duplicate_episode(path: &Path, index: usize, at: &str) -> DataError {
+    DataError::invalid(
+        path,
+        format!(
+            "episode_index {index} is listed twice ({at}); every episode must appear once: the \
+             episode table is damaged, re-download the dataset or regenerate its meta/ files"
+        ),
+    )
+}
+
+/// All files under `dir` (recursively, directories left out, each folder listed once even
+/// through symlinks), sorted by path.
 pub(crate) fn files_recursive(dir: &Path) -> Result<Vec<PathBuf>, DataError> {
     let mut out = Vec::new();
     let mut stack = vec![dir.to_path_buf()];
+    // Folders already listed, resolved: a symlink loop (`data/a -> ..`) is listed once.
+    let mut seen = std::collections::HashSet::new();
     while let Some(d) = stack.pop() {
+        if !seen.insert(d.canonicalize().map_err(|e| DataError::io(&d, e))?) {
+            continue;
+        }
         for entry in std::fs::read_dir(&d).map_err(|e| DataError::io(&d, e))? {
             let entry = entry.map_err(|e| DataError::io(&d, e))?;
             let p = entry.path();
@@ -479,9 +542,10 @@ pub(crate) fn read_v30(
     let video_template = info.video_path.as_deref();
 
     let mut episodes = Vec::new();
+    let mut seen: BTreeMap<usize, (&Path, usize)> = BTreeMap::new();
     for file in &files {
         let t = Table::open(file, None)?;
-        for row in t.rows(&name_refs, None)? {
+        for (row_no, row) in (1..).zip(t.rows(&name_refs, None)?) {
             let int = |i: usize| -> Result<usize, DataError> {
                 field_i64(&row[i])
                     .filter(|v| *v >= 0)
@@ -494,8 +558,17 @@ pub(crate) fn read_v30(
                     })
             };
             let index = int(0)?;
+            if let Some((first, first_row)) = seen.insert(index, (file, row_no)) {
+                let at = if first == file.as_path() {
+                    format!("rows {first_row} and {row_no}")
+                } else {
+                    format!("row {first_row} of {} and row {row_no}", first.display())
+                };
+                return Err(duplicate_episode(file, index, &at));
+            }
             let ep_tasks = field_strings(&row[1]).unwrap_or_default();
             let length = int(2)?;
+            check_length(file, index, length)?;
             let data_file = format_template(
                 &info.data_path,
                 &[
@@ -504,6 +577,7 @@ pub(crate) fn read_v30(
                 ],
             )
             .map_err(|r| DataError::invalid(&info_path, r))?;
+            check_relative(Path::new(&data_file), &info_path, "data_path")?;
             let from_index = int(5)?;
             let mut videos = BTreeMap::new();
             for (k, key) in video_keys.iter().enumerate() {
@@ -523,6 +597,7 @@ pub(crate) fn read_v30(
                     ],
                 )
                 .map_err(|r| DataError::invalid(&info_path, r))?;
+                check_relative(Path::new(&vfile), &info_path, "video_path")?;
                 let from_timestamp = field_f64(&row[base + 2]).ok_or_else(|| {
                     DataError::invalid(
                         file,
