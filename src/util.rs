@@ -66,6 +66,90 @@ pub fn atomic_write(path: &Path, bytes: &[u8]) -> io::Result<()> {
     })
 }
 
+/// The names of the tensors that hold a NaN or an infinity (in the order given). One pass per
+/// tensor (`x · 0` is 0 for every finite `x`, NaN otherwise, so the sum is 0 or NaN) and one
+/// device → host copy for all of them.
+pub fn non_finite_names<'a>(
+    named: impl IntoIterator<Item = (&'a str, &'a candle_core::Tensor)>,
+) -> candle_core::Result<Vec<String>> {
+    let mut names = vec![];
+    let mut sums = vec![];
+    for (k, t) in named {
+        if !t.dtype().is_float() || t.elem_count() == 0 {
+            continue;
+        }
+        let s = t.affine(0.0, 0.0)?.sum_all()?.to_dtype(candle_core::DType::F32)?;
+        names.push(k.to_string());
+        sums.push(s.to_device(&candle_core::Device::Cpu)?);
+    }
+    if sums.is_empty() {
+        return Ok(vec![]);
+    }
+    let v: Vec<f32> = candle_core::Tensor::stack(&sums, 0)?.to_vec1()?;
+    Ok(names
+        .into_iter()
+        .zip(v)
+        .filter(|(_, s)| !s.is_finite())
+        .map(|(k, _)| k)
+        .collect())
+}
+
+/// `n of m tensors (a, b, c, …)`: a short list of non-finite tensor names for a message.
+pub fn name_some(names: &[String], of: usize) -> String {
+    let shown: Vec<&str> = names.iter().take(3).map(String::as_str).collect();
+    format!(
+        "{} of {of} tensors ({}{})",
+        names.len(),
+        shown.join(", "),
+        if names.len() > 3 { ", …" } else { "" }
+    )
+}
+
+/// Write tensors as a safetensors file, atomically (see [`atomic_write_with`]), streamed tensor
+/// by tensor. Unlike `safetensors::serialize_to_file` (a private temp file, mode 0600) the file
+/// gets the usual permissions (0666 minus the umask, like any file this tool writes).
+pub fn write_safetensors<S, V>(
+    path: &Path,
+    tensors: impl IntoIterator<Item = (S, V)>,
+    metadata: Option<std::collections::HashMap<String, String>>,
+) -> io::Result<()>
+where
+    S: AsRef<str>,
+    V: safetensors::View,
+{
+    let mut items: Vec<(String, V)> = tensors
+        .into_iter()
+        .map(|(k, v)| (k.as_ref().to_string(), v))
+        .collect();
+    items.sort_by(|a, b| a.0.cmp(&b.0));
+    let mut header = serde_json::Map::new();
+    if let Some(m) = metadata {
+        header.insert("__metadata__".into(), serde_json::json!(m));
+    }
+    let mut offset = 0usize;
+    for (k, v) in &items {
+        let n = v.data_len();
+        header.insert(
+            k.clone(),
+            serde_json::json!({"dtype": v.dtype(), "shape": v.shape(), "data_offsets": [offset, offset + n]}),
+        );
+        offset += n;
+    }
+    let mut h = serde_json::to_vec(&header).map_err(io::Error::other)?;
+    while h.len() % 8 != 0 {
+        h.push(b' ');
+    }
+    atomic_write_with(path, |tmp| {
+        let mut f = io::BufWriter::with_capacity(1 << 20, fs::File::create(tmp)?);
+        f.write_all(&(h.len() as u64).to_le_bytes())?;
+        f.write_all(&h)?;
+        for (_, v) in &items {
+            f.write_all(&v.data())?;
+        }
+        f.flush()
+    })
+}
+
 /// SHA-256 of a file's bytes, as lowercase hex.
 pub fn sha256_file(path: &Path) -> io::Result<String> {
     let mut f = fs::File::open(path)?;
@@ -272,6 +356,54 @@ mod tests {
     }
 
     #[test]
+    fn safetensors_round_trip_with_normal_permissions() {
+        use candle_core::{Device, Tensor};
+        use std::os::unix::fs::PermissionsExt;
+        let dir = tempfile::tempdir().unwrap();
+        let p = dir.path().join("t.safetensors");
+        let a = Tensor::new(&[[1.0f32, 2.0], [3.0, 4.0]], &Device::Cpu).unwrap();
+        let b = Tensor::new(&[7u8], &Device::Cpu).unwrap();
+        let c = a.to_dtype(candle_core::DType::BF16).unwrap();
+        let meta = [("k".to_string(), "v".to_string())].into_iter().collect();
+        write_safetensors(&p, [("a", &a), ("b", &b), ("c", &c)], Some(meta)).unwrap();
+        let back = candle_core::safetensors::load(&p, &Device::Cpu).unwrap();
+        assert_eq!(back["a"].to_vec2::<f32>().unwrap(), a.to_vec2::<f32>().unwrap());
+        assert_eq!(back["b"].to_vec1::<u8>().unwrap(), vec![7]);
+        assert_eq!(back["c"].dtype(), candle_core::DType::BF16);
+        let bytes = fs::read(&p).unwrap();
+        let st = safetensors::SafeTensors::deserialize(&bytes).unwrap();
+        assert_eq!(st.names().len(), 3);
+        let (_, m) = safetensors::SafeTensors::read_metadata(&bytes).unwrap();
+        assert_eq!(m.metadata().as_ref().unwrap()["k"], "v");
+        // the mode a plain File::create gets under this process's umask, not 0600
+        let probe = dir.path().join("probe");
+        fs::File::create(&probe).unwrap();
+        let want = fs::metadata(&probe).unwrap().permissions().mode() & 0o777;
+        let got = fs::metadata(&p).unwrap().permissions().mode() & 0o777;
+        assert_eq!(got, want, "{got:o} vs {want:o}");
+        assert!(!partial_path(&p).exists());
+    }
+
+    /// A full disk, simulated for one file: its temporary name is a symlink to /dev/full, so
+    /// the write fails with ENOSPC; the old file is kept and no partial file is left.
+    #[test]
+    fn a_full_disk_keeps_the_old_file() {
+        if !Path::new("/dev/full").exists() {
+            return;
+        }
+        let dir = tempfile::tempdir().unwrap();
+        let p = dir.path().join("m.safetensors");
+        fs::write(&p, b"old").unwrap();
+        std::os::unix::fs::symlink("/dev/full", partial_path(&p)).unwrap();
+        let t = candle_core::Tensor::zeros(4096, candle_core::DType::F32, &candle_core::Device::Cpu)
+            .unwrap();
+        let e = write_safetensors(&p, [("t", &t)], None).unwrap_err();
+        assert_eq!(e.kind(), io::ErrorKind::StorageFull, "{e}");
+        assert_eq!(fs::read(&p).unwrap(), b"old");
+        assert!(fs::symlink_metadata(partial_path(&p)).is_err());
+    }
+
+    #[test]
     fn devices_parse() {
         assert!(parse_device("cpu").unwrap().is_cpu());
         assert!(parse_device("CPU").unwrap().is_cpu());
@@ -286,6 +418,23 @@ mod tests {
         p.inc(10);
         let l = p.line();
         assert!(l.starts_with("job: 50/100 images (50.0%)"), "{l}");
+    }
+
+    #[test]
+    fn non_finite_tensors_are_named() {
+        use candle_core::{Device, Tensor};
+        let d = Device::Cpu;
+        let a = Tensor::new(&[1.0f32, -3e38, 0.0], &d).unwrap();
+        let b = Tensor::new(&[1.0f32, f32::NAN], &d).unwrap();
+        let c = Tensor::new(&[f32::NEG_INFINITY], &d).unwrap();
+        let i = Tensor::new(&[1u32, 2], &d).unwrap();
+        let big = Tensor::full(3e38f32, 1000, &d).unwrap(); // its sum overflows; it is finite
+        let n =
+            non_finite_names([("a", &a), ("b", &b), ("c", &c), ("i", &i), ("big", &big)]).unwrap();
+        assert_eq!(n, vec!["b".to_string(), "c".to_string()]);
+        let h = b.to_dtype(candle_core::DType::BF16).unwrap();
+        assert_eq!(non_finite_names([("h", &h)]).unwrap(), vec!["h".to_string()]);
+        assert_eq!(name_some(&n, 5), "2 of 5 tensors (b, c)");
     }
 
     #[test]

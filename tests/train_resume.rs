@@ -215,4 +215,44 @@ fn nan_stops_the_run_naming_step_and_components() {
     );
     assert_eq!(t.step, 2);
     assert!(tmp.path().join("nan/checkpoints/000002").exists());
+    // the message says what is on disk, truthfully
+    assert!(
+        e.contains("000002 (step 2) is intact") && e.contains("before updating the weights"),
+        "{e}"
+    );
+}
+
+/// A learning rate that makes the update overflow: the step is refused before any checkpoint
+/// of it is written, and the message names the checkpoint that is on disk (finite).
+#[test]
+fn a_non_finite_update_is_never_saved() {
+    let tmp = tempfile::tempdir().unwrap();
+    let fx = fixture();
+    let model = fx.model().unwrap();
+    let rc = robust_cfg(&fx);
+    let params = RobustParams::init(&rc, model.action_width(), 5, model.device()).unwrap();
+    let (dir, _) = RunDir::open(&tmp.path().join("div"), RunMode::Fresh).unwrap();
+    let mut cfg = loop_cfg(Some(2));
+    cfg.save_every = 1;
+    let mut t = Trainer::new(&model, rc, Some(params), optim(), cfg, dir, None).unwrap();
+    let mut src = source(&fx, None);
+    t.fit(&mut src).unwrap();
+    assert_eq!(t.step, 2);
+    // diverge from step 3 on
+    t.cfg.stop_after = None;
+    t.schedule.lr = 1e300;
+    t.schedule.warmup = 0;
+    let e = t.fit(&mut src).unwrap_err().to_string();
+    assert!(
+        e.contains("the update of step 3 made")
+            && e.contains("non-finite")
+            && e.contains("000002 (step 2) is intact")
+            && e.contains("Lower optim.lr"),
+        "{e}"
+    );
+    assert!(!tmp.path().join("div/checkpoints/000003").exists());
+    let last = tmp.path().join("div/checkpoints/last/model.safetensors");
+    let m = candle_core::safetensors::load(&last, &candle_core::Device::Cpu).unwrap();
+    let bad = robust_wam::util::non_finite_names(m.iter().map(|(k, t)| (k.as_str(), t))).unwrap();
+    assert!(bad.is_empty(), "{bad:?}");
 }

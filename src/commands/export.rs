@@ -70,9 +70,26 @@ pub fn run(args: ExportArgs) -> anyhow::Result<()> {
         .with_context(|| format!("{}", mp.display()))?
         .into_iter()
         .collect();
+    let bad = crate::util::non_finite_names(all.iter().map(|(k, t)| (k.as_str(), t)))?;
+    if !bad.is_empty() {
+        bail!(
+            "{}: {} hold NaN or infinite values: the run diverged before this checkpoint was \
+             saved (a run of this version never saves such a step); export an earlier \
+             checkpoint, or train again with a lower optim.lr. Nothing was written",
+            mp.display(),
+            crate::util::name_some(&bad, all.len())
+        );
+    }
     if args.out.join(MODEL_WEIGHTS).exists() || args.out.join(POLICY_JSON).exists() {
         bail!(
             "{} already holds an export; choose another --out or remove it",
+            args.out.display()
+        );
+    }
+    if std::fs::read_dir(&args.out).is_ok_and(|mut d| d.next().is_some()) {
+        bail!(
+            "--out {} exists and is not empty; choose a new directory (the export is written \
+             next to it and renamed into place)",
             args.out.display()
         );
     }
@@ -102,17 +119,18 @@ pub fn run(args: ExportArgs) -> anyhow::Result<()> {
         .map(|(k, t)| (k.clone(), t.clone()))
         .collect();
     let mcfg = read_model_config(&run_mcfg)?;
-    std::fs::create_dir_all(&args.out).with_context(|| format!("{}", args.out.display()))?;
+    // everything is written into a temporary sibling directory, verified there and renamed to
+    // --out at the end: a failure or a kill never leaves a complete-looking export
+    let staging = Staging::new(&args.out)?;
+    let dir = staging.dir.clone();
     for (src, name) in [(&run_policy, POLICY_JSON), (&run_mcfg, MODEL_CONFIG)] {
         let bytes = std::fs::read(src).with_context(|| format!("{}", src.display()))?;
-        crate::util::atomic_write(&args.out.join(name), &bytes)?;
+        let dst = dir.join(name);
+        crate::util::atomic_write(&dst, &bytes).with_context(|| dst.display().to_string())?;
     }
-    let out_model = args.out.join("model.safetensors");
-    let kept_map: HashMap<String, Tensor> = kept.clone().into_iter().collect();
-    crate::util::atomic_write_with(&out_model, |tmp| {
-        candle_core::safetensors::save(&kept_map, tmp).map_err(std::io::Error::other)
-    })
-    .with_context(|| format!("{}", out_model.display()))?;
+    let out_model = dir.join(MODEL_WEIGHTS);
+    crate::util::write_safetensors(&out_model, &kept, None)
+        .with_context(|| format!("{}", out_model.display()))?;
     if let Some(q) = kept.get(KEY_QUERIES) {
         let r = &cfg.robust;
         let meta = serde_json::json!({
@@ -129,8 +147,9 @@ pub fn run(args: ExportArgs) -> anyhow::Result<()> {
             "positions": r.query_positions(mcfg.action_horizon),
             "positions_meaning": "0-indexed action step tau_j - 1, tau_j = min(j*delta, L); null = identity rotation",
         });
-        let mpath = args.out.join(ROBUST_JSON);
-        crate::util::atomic_write(&mpath, serde_json::to_string_pretty(&meta)?.as_bytes())?;
+        let mpath = dir.join(ROBUST_JSON);
+        crate::util::atomic_write(&mpath, serde_json::to_string_pretty(&meta)?.as_bytes())
+            .with_context(|| mpath.display().to_string())?;
     }
     // verification: strict load of the WAM keys, bit-identical tensors
     let back: BTreeMap<String, Tensor> = candle_core::safetensors::load(&out_model, &Device::Cpu)?
@@ -152,7 +171,7 @@ pub fn run(args: ExportArgs) -> anyhow::Result<()> {
         }
     }
     let wam_for_pt = args.reference_pt.then(|| wam.clone());
-    let max_diff = verify_actions(&args.out, &mcfg, wam, &all, &cfg)?;
+    let max_diff = verify_actions(&dir, &mcfg, wam, &all, &cfg)?;
     if let Some(w) = wam_for_pt {
         let sp = ck.join("training_state/state.json");
         let state: crate::train::run::TrainingState = serde_json::from_str(
@@ -167,15 +186,16 @@ pub fn run(args: ExportArgs) -> anyhow::Result<()> {
             &Device::Cpu,
             candle_core::DType::F32,
         )?;
-        let pt = args.out.join("fastwam.pt");
+        let pt = dir.join("fastwam.pt");
         m.save_checkpoint(&pt, step)?;
         FastWam::load(&mcfg, &pt, &Device::Cpu, candle_core::DType::F32)
             .context("the written fastwam.pt does not load back")?;
         println!(
             "wrote {} (the reference's payload, step {step}; no queries)",
-            pt.display()
+            args.out.join("fastwam.pt").display()
         );
     }
+    staging.commit()?;
     for k in dropped.keys() {
         println!("dropped {k} {:?}", dropped[k].dims());
     }
@@ -200,6 +220,50 @@ pub fn run(args: ExportArgs) -> anyhow::Result<()> {
         }
     );
     Ok(())
+}
+
+/// The export's temporary directory `.<out>.partial` beside `--out`: removed on drop unless
+/// [`Staging::commit`] renamed it to `--out`.
+struct Staging {
+    dir: PathBuf,
+    out: PathBuf,
+    done: bool,
+}
+
+impl Staging {
+    fn new(out: &Path) -> anyhow::Result<Self> {
+        let dir = crate::util::partial_path(out);
+        if dir.exists() {
+            std::fs::remove_dir_all(&dir)
+                .with_context(|| format!("removing a stale {}", dir.display()))?;
+        }
+        std::fs::create_dir_all(&dir).with_context(|| format!("{}", dir.display()))?;
+        Ok(Self {
+            dir,
+            out: out.to_path_buf(),
+            done: false,
+        })
+    }
+
+    /// Rename the finished export to `--out` (an empty `--out` is replaced).
+    fn commit(mut self) -> anyhow::Result<()> {
+        if self.out.is_dir() {
+            std::fs::remove_dir(&self.out)
+                .with_context(|| format!("--out {} (not empty?)", self.out.display()))?;
+        }
+        std::fs::rename(&self.dir, &self.out)
+            .with_context(|| format!("renaming {} to {}", self.dir.display(), self.out.display()))?;
+        self.done = true;
+        Ok(())
+    }
+}
+
+impl Drop for Staging {
+    fn drop(&mut self) {
+        if !self.done {
+            let _ = std::fs::remove_dir_all(&self.dir);
+        }
+    }
 }
 
 /// Seeded `N(0, 1)` values of a shape (the verification's synthetic inputs).

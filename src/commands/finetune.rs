@@ -41,8 +41,13 @@ pub struct FinetuneArgs {
     #[arg(long)]
     pub overwrite: bool,
     /// Stop after this many steps in total (a time budget; resume later with --resume).
-    #[arg(long)]
+    #[arg(long, value_parser = clap::value_parser!(u64).range(1..))]
     pub stop_after: Option<u64>,
+    /// With --resume: let this key of the config differ from the run's own `config.yaml`
+    /// (repeatable). Only keys that leave the steps already taken unchanged may: train.steps,
+    /// train.log_every, train.save_every, train.eval_every, train.eval_samples, train.device.
+    #[arg(long = "allow-config-change", value_name = "KEY", requires = "resume")]
+    pub allow_config_change: Vec<String>,
     /// Progress display: auto (bar on a terminal, lines otherwise), bar, lines, none.
     #[arg(long, default_value = "auto")]
     pub progress: String,
@@ -50,7 +55,7 @@ pub struct FinetuneArgs {
 
 /// Run the command.
 pub fn run(args: FinetuneArgs) -> anyhow::Result<()> {
-    let cfg = FinetuneConfig::load(&args.config, &args.set)?;
+    let mut cfg = FinetuneConfig::load(&args.config, &args.set)?;
     cfg.validate()?;
     let progress = match args.progress.as_str() {
         "auto" => ProgressMode::Auto,
@@ -87,6 +92,11 @@ pub fn run(args: FinetuneArgs) -> anyhow::Result<()> {
         mcfg.action_horizon,
     )?;
     cfg.validate_against(&facts)?;
+    cfg.validate_image_size(mcfg.pixel_multiple())?;
+    if targets.is_some() && cfg.data.teacher_sha256.is_none() {
+        // recorded in the run's config.yaml: a resume with another teacher's targets is refused
+        cfg.data.teacher_sha256 = Some(facts.target_teacher_sha256.clone());
+    }
     let mode = if args.resume {
         RunMode::Resume
     } else if args.overwrite {
@@ -95,6 +105,54 @@ pub fn run(args: FinetuneArgs) -> anyhow::Result<()> {
         RunMode::Fresh
     };
     let (run, resume) = RunDir::open(&cfg.train.output_dir, mode)?;
+    // the schedule length the checkpoint was written with (differs when train.steps changes)
+    let mut ck_steps = cfg.train.steps;
+    if let Some(dir) = &resume {
+        let saved_path = run.root().join("config.yaml");
+        let saved = FinetuneConfig::load(&saved_path, &[]).with_context(|| {
+            format!(
+                "cannot resume: the run's own config {} is unreadable, so the new config cannot \
+                 be checked against it; restore it",
+                saved_path.display()
+            )
+        })?;
+        let changes = crate::train::compat::check(
+            &saved,
+            &cfg,
+            &args.allow_config_change,
+            &saved_path,
+        )
+        .map_err(anyhow::Error::msg)?;
+        for c in &changes {
+            eprintln!("resume: {} changes from {} to {}", c.key, c.was, c.now);
+        }
+        let state = crate::train::run::read_state(dir)?;
+        ck_steps = state.schedule.2;
+        let end = args
+            .stop_after
+            .map_or(cfg.train.steps, |s| s.min(cfg.train.steps));
+        if state.step >= end {
+            let why = match args.stop_after {
+                Some(s) if s < cfg.train.steps => format!("--stop-after {s} is reached"),
+                _ => format!(
+                    "the run is complete (train.steps {}); to train longer, resume with \
+                     --set train.steps=N --allow-config-change train.steps",
+                    cfg.train.steps
+                ),
+            };
+            eprintln!(
+                "nothing to do: {} is at step {}; {why}",
+                dir.display(),
+                state.step
+            );
+            println!("run: {}", run.root().display());
+            println!(
+                "last checkpoint: {}",
+                run.root().join("checkpoints/last").display()
+            );
+            return Ok(());
+        }
+    }
     let model = match &cfg.model.checkpoint {
         Some(p) => FastWam::load(&mcfg, p, &device, dtype)
             .with_context(|| format!("model.checkpoint {}", p.display()))?,
@@ -105,7 +163,30 @@ pub fn run(args: FinetuneArgs) -> anyhow::Result<()> {
     let params = (cfg.robust.num_queries() > 0)
         .then(|| RobustParams::init(&cfg.robust, model.action_width(), cfg.train.seed, &device))
         .transpose()?;
-    run.write_config(&cfg.to_yaml())?;
+    let lc = LoopConfig {
+        steps: ck_steps,
+        grad_accum: cfg.train.grad_accum,
+        seed: cfg.train.seed,
+        log_every: cfg.train.log_every,
+        save_every: cfg.train.save_every,
+        stop_after: args.stop_after,
+        progress,
+    };
+    let root = run.root().to_path_buf();
+    // the checkpoint is read and checked (keys, shapes, finite values, seed) before the data
+    // thread starts
+    let mut t = Trainer::new(
+        &model,
+        cfg.robust.clone(),
+        params,
+        cfg.optim.clone(),
+        lc,
+        run,
+        resume.as_deref(),
+    )?;
+    if ck_steps != cfg.train.steps {
+        t.set_total_steps(cfg.train.steps);
+    }
     let spec = SourceSpec {
         batch_size: cfg.train.batch_size,
         horizon: model.action_horizon(),
@@ -129,32 +210,16 @@ pub fn run(args: FinetuneArgs) -> anyhow::Result<()> {
         vae_path,
         vae_cfg,
     );
-    pspec.write(&run.root().join(POLICY_JSON))?;
-    crate::util::atomic_write(&run.root().join(MODEL_CONFIG), mtext.as_bytes())?;
     let eval = (cfg.train.eval_every > 0)
         .then(|| eval_hook(&mut inner, cfg.train.eval_samples, cfg.train.seed, &model))
         .transpose()?;
+    // written once everything is checked: a refused start changes none of them
+    t.run.write_config(&cfg.to_yaml())?;
+    pspec.write(&root.join(POLICY_JSON))?;
+    let mp = root.join(MODEL_CONFIG);
+    crate::util::atomic_write(&mp, mtext.as_bytes()).with_context(|| mp.display().to_string())?;
     // frames, VAE latents and targets of the next micro-batches are prepared on a worker thread
     let mut src = Prefetch::spawn(move |i| inner.get(i), cfg.data.prefetch);
-    let lc = LoopConfig {
-        steps: cfg.train.steps,
-        grad_accum: cfg.train.grad_accum,
-        seed: cfg.train.seed,
-        log_every: cfg.train.log_every,
-        save_every: cfg.train.save_every,
-        stop_after: args.stop_after,
-        progress,
-    };
-    let root = run.root().to_path_buf();
-    let mut t = Trainer::new(
-        &model,
-        cfg.robust.clone(),
-        params,
-        cfg.optim.clone(),
-        lc,
-        run,
-        resume.as_deref(),
-    )?;
     if let Some(f) = eval {
         t.eval = Some((cfg.train.eval_every, f));
     }

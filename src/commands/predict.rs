@@ -136,6 +136,7 @@ pub fn policy_from_config(
         let (mut all, mut dim) = (vec![], 0);
         for ep in ds.episodes() {
             let (v, d) = ds.column_f32(ep.index, key)?;
+            crate::train::data::check_finite(&ds, ep.index, key, &v, d)?;
             all.extend(v);
             dim = d;
         }

@@ -66,6 +66,9 @@ pub enum PolicyError {
     /// The observation does not fit the policy.
     #[error("invalid observation: {0}")]
     Input(String),
+    /// The model produced NaN / infinite actions (never returned as an answer).
+    #[error("{0}")]
+    NonFinite(String),
 }
 
 impl From<crate::text::TextError> for PolicyError {
@@ -367,7 +370,31 @@ impl Policy {
         let wp = dir.join(MODEL_WEIGHTS);
         let mut tensors: HashMap<String, Tensor> =
             candle_core::safetensors::load(&wp, device).map_err(|e| file_err(&wp, e))?;
+        let mut bad = crate::util::non_finite_names(tensors.iter().map(|(k, t)| (k.as_str(), t)))?;
+        if !bad.is_empty() {
+            bad.sort();
+            return Err(file_err(
+                &wp,
+                format!(
+                    "{} hold NaN or infinite values (weights of a run that diverged); export an \
+                     earlier checkpoint of the run",
+                    crate::util::name_some(&bad, tensors.len())
+                ),
+            ));
+        }
         let queries = tensors.remove(KEY_QUERIES);
+        let rp = dir.join(ROBUST_JSON);
+        if queries.is_none() && rp.exists() {
+            return Err(file_err(
+                &rp,
+                format!(
+                    "describes Robust-WAM queries, but {} holds no `{KEY_QUERIES}` (the weights of \
+                     a baseline or base model): the files come from different exports; export \
+                     the run again into a new directory",
+                    wp.display()
+                ),
+            ));
+        }
         let model = FastWam::from_tensors(
             &mcfg,
             tensors,
@@ -602,6 +629,14 @@ impl Policy {
         let noise = seeded_noise(input.seed, (1, l, a), &self.device)?;
         let x = self.sample(&obs, &noise)?; // [1, L, a]
         let norm: Vec<f32> = x.flatten_all()?.to_vec1()?;
+        let bad = norm.iter().filter(|v| !v.is_finite()).count();
+        if bad > 0 {
+            return Err(PolicyError::NonFinite(format!(
+                "the model produced {bad} non-finite values in its [{l} x {a}] action chunk for \
+                 this observation (weights of {} under this input); no actions returned",
+                self.source.display()
+            )));
+        }
         let actions = norm
             .iter()
             .enumerate()

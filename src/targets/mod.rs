@@ -20,7 +20,7 @@ use std::path::{Path, PathBuf};
 use candle_core::{DType, Device, Tensor};
 use serde::{Deserialize, Serialize};
 
-use crate::util::{atomic_write, atomic_write_with, is_partial_path};
+use crate::util::{atomic_write, is_partial_path};
 
 /// `format` field of every manifest.
 pub const FORMAT_NAME: &str = "robust-wam-targets";
@@ -506,11 +506,7 @@ impl TargetsWriter {
         .into_iter()
         .collect();
         let tensors = [("targets", &stored), ("frame_index", &fi)];
-        atomic_write_with(&path, |tmp| {
-            safetensors::serialize_to_file(tensors, Some(metadata), tmp)
-                .map_err(std::io::Error::other)
-        })
-        .map_err(io_err(&path))?;
+        crate::util::write_safetensors(&path, tensors, Some(metadata)).map_err(io_err(&path))?;
         self.records.insert(
             episode,
             EpisodeRecord {

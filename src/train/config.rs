@@ -169,6 +169,11 @@ pub struct DataSection {
     /// Micro-batches prepared ahead on the data thread (≥ 1).
     #[serde(default = "d_prefetch")]
     pub prefetch: usize,
+    /// SHA-256 of the teacher weights the targets must come from (the targets manifest's
+    /// `teacher.weights_sha256`). `null`: whatever the targets hold, recorded here in the run's
+    /// `config.yaml` at start, so a resume with targets of another teacher is refused.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub teacher_sha256: Option<String>,
 }
 
 fn d_eval_samples() -> usize {
@@ -249,6 +254,8 @@ pub struct DataFacts {
     pub target_dim: usize,
     /// Frame stride of the stored targets.
     pub target_stride: usize,
+    /// SHA-256 of the teacher weights in the manifest (empty without targets).
+    pub target_teacher_sha256: String,
     /// The model's action dimension.
     pub model_action_dim: usize,
     /// The model's proprio dimension.
@@ -275,7 +282,8 @@ impl DataFacts {
             .into_iter()
             .filter_map(|k| dataset.feature(&k).map(|f| (k.clone(), f.dim())))
             .collect();
-        let (target_cameras, target_fingerprint, target_dim, target_stride) = match targets {
+        let (target_cameras, target_fingerprint, target_dim, target_stride, teacher) = match targets
+        {
             Some(t) => {
                 let p = &t.manifest().provenance;
                 (
@@ -283,9 +291,10 @@ impl DataFacts {
                     p.dataset.fingerprint.clone(),
                     p.teacher.hidden_size,
                     p.frame_stride,
+                    p.teacher.weights_sha256.clone(),
                 )
             }
-            None => (vec![], String::new(), 0, 0),
+            None => (vec![], String::new(), 0, 0, String::new()),
         };
         Ok(Self {
             dataset_cameras: dataset.camera_keys(),
@@ -295,6 +304,7 @@ impl DataFacts {
             target_fingerprint,
             target_dim,
             target_stride,
+            target_teacher_sha256: teacher,
             model_action_dim,
             model_proprio_dim,
             model_horizon,
@@ -483,6 +493,21 @@ impl FinetuneConfig {
                     ),
                 ));
             }
+            if let Some(want) = &self.data.teacher_sha256 {
+                if *want != f.target_teacher_sha256 {
+                    return Err(invalid(
+                        "data.teacher_sha256",
+                        format!(
+                            "the targets in {} were made by teacher weights with sha256 {}, \
+                             the config expects {}; re-run extract-targets with the expected \
+                             teacher, or set data.teacher_sha256 to the targets' teacher",
+                            self.data.targets.display(),
+                            f.target_teacher_sha256,
+                            want
+                        ),
+                    ));
+                }
+            }
             if r.d_z != f.target_dim {
                 return Err(invalid(
                     "robust.d_z",
@@ -549,6 +574,40 @@ impl FinetuneConfig {
     }
 }
 
+impl FinetuneConfig {
+    /// `data.image_size` against the model's pixel multiple `m` (FastWAM: the VAE's ×16
+    /// spatial downsampling × the DiT's 2×2 patch = 32): the height and the width of the
+    /// cameras side by side (`W · C`) must be multiples of `m`.
+    pub fn validate_image_size(&self, m: usize) -> Result<(), ConfigError> {
+        let [h, w] = self.data.image_size;
+        let c = self.data.video_cameras.len().max(1);
+        let up = |x: usize, k: usize| x.div_ceil(k).max(1) * k;
+        let wk = m / gcd(m, c); // W·C % m == 0 ⇔ W % (m / gcd(m, C)) == 0
+        if h % m != 0 || (w * c) % m != 0 {
+            return Err(invalid(
+                "data.image_size",
+                format!(
+                    "[{h}, {w}] with {c} camera(s) side by side gives {h} × {} pixels; the model \
+                     needs both sides to be multiples of {m} (the VAE's ×16 downsampling × the \
+                     DiT's 2×2 patch); set data.image_size: [{}, {}]",
+                    w * c,
+                    up(h, m),
+                    up(w, wk)
+                ),
+            ));
+        }
+        Ok(())
+    }
+}
+
+fn gcd(a: usize, b: usize) -> usize {
+    if b == 0 {
+        a
+    } else {
+        gcd(b, a % b)
+    }
+}
+
 fn short(s: &str) -> &str {
     &s[..s.len().min(12)]
 }
@@ -574,6 +633,7 @@ mod tests {
             target_fingerprint: "abc".into(),
             target_dim: 64,
             target_stride: 1,
+            target_teacher_sha256: "t1".into(),
             model_action_dim: 4,
             model_proprio_dim: 18,
             model_horizon: 8,
@@ -642,6 +702,31 @@ mod tests {
     }
 
     #[test]
+    fn image_size_must_fit_the_vae_and_the_patch() {
+        tiny(&[]).unwrap().validate_image_size(32).unwrap(); // [64, 64] × 2 cameras
+        let e = tiny(&["data.image_size=[60, 64]"])
+            .unwrap()
+            .validate_image_size(32)
+            .unwrap_err()
+            .to_string();
+        assert!(
+            e.contains("data.image_size") && e.contains("multiples of 32") && e.contains("[64, 64]"),
+            "{e}"
+        );
+        // the width counts side by side: 2 cameras × 48 = 96 = 3 × 32 is fine
+        tiny(&["data.image_size=[64, 48]"])
+            .unwrap()
+            .validate_image_size(32)
+            .unwrap();
+        let e = tiny(&["data.image_size=[64, 40]"])
+            .unwrap()
+            .validate_image_size(32)
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("64 × 80") && e.contains("[64, 48]"), "{e}");
+    }
+
+    #[test]
     fn unknown_keys_are_errors() {
         let e = FinetuneConfig::from_yaml(&TINY.replace("batch_size", "batch_sise"), &[], "x.yaml")
             .unwrap_err()
@@ -689,6 +774,19 @@ mod tests {
         f.target_dim = 768;
         let e = c.validate_against(&f).unwrap_err().to_string();
         assert!(e.contains("robust.d_z") && e.contains("768"), "{e}");
+        let e = tiny(&["data.teacher_sha256=t2"])
+            .unwrap()
+            .validate_against(&facts())
+            .unwrap_err()
+            .to_string();
+        assert!(
+            e.contains("data.teacher_sha256") && e.contains("sha256 t1") && e.contains("expects t2"),
+            "{e}"
+        );
+        tiny(&["data.teacher_sha256=t1"])
+            .unwrap()
+            .validate_against(&facts())
+            .unwrap();
         let mut f = facts();
         f.target_stride = 4;
         let e = c.validate_against(&f).unwrap_err().to_string();

@@ -43,6 +43,34 @@ fn data_err(e: impl std::fmt::Display) -> TrainError {
     TrainError::Data(e.to_string())
 }
 
+/// Refuse a column with a NaN or an infinity (it would train on it and write `null` statistics
+/// into `policy.json`), naming the first bad value's episode, frame, key and dimension.
+pub fn check_finite(
+    ds: &LeRobotDataset,
+    episode: usize,
+    key: &str,
+    values: &[f32],
+    dim: usize,
+) -> Result<(), TrainError> {
+    let Some(i) = values.iter().position(|v| !v.is_finite()) else {
+        return Ok(());
+    };
+    let n = values.iter().filter(|v| !v.is_finite()).count();
+    let file = ds
+        .episode(episode)
+        .map(|e| ds.root().join(&e.data_file).display().to_string())
+        .unwrap_or_else(|_| ds.root().display().to_string());
+    Err(data_err(format!(
+        "{file}: episode {episode} frame {} column `{key}`[{}] is {} ({n} non-finite value{} in \
+         this episode): fix or drop the episode in the dataset (statistics and training need \
+         finite values)",
+        i / dim.max(1),
+        i % dim.max(1),
+        values[i],
+        if n == 1 { "" } else { "s" }
+    )))
+}
+
 /// What the source needs to know.
 #[derive(Debug, Clone)]
 pub struct SourceSpec {
@@ -107,6 +135,8 @@ impl LeRobotSource {
                 .column_f32(ep.index, &spec.action_key)
                 .map_err(data_err)?;
             let (s, e) = ds.column_f32(ep.index, &spec.state_key).map_err(data_err)?;
+            check_finite(&ds, ep.index, &spec.action_key, &a, d)?;
+            check_finite(&ds, ep.index, &spec.state_key, &s, e)?;
             ad = d;
             sd = e;
             all_a.extend_from_slice(&a);

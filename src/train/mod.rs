@@ -1,6 +1,7 @@
 //! Training: the optimiser with savable state and its schedule ([`optim`]), the run directory
 //! and checkpoints ([`run`]), the loop ([`trainer`]) and the loss-curve plot ([`plot`]).
 
+pub mod compat;
 pub mod config;
 pub mod data;
 pub mod optim;
@@ -47,7 +48,7 @@ pub enum TrainError {
     #[error("checkpoint: {0}")]
     Checkpoint(String),
     /// A loss or the gradient norm is NaN / infinite.
-    #[error("non-finite value at step {step} (micro-batch {micro}): {components}; the run stopped, the last checkpoint is intact")]
+    #[error("non-finite value at step {step} (micro-batch {micro}): {components}; the run stopped before updating the weights; {saved}")]
     NonFinite {
         /// 1-indexed step.
         step: u64,
@@ -55,6 +56,21 @@ pub enum TrainError {
         micro: u64,
         /// Every loss component with its value.
         components: String,
+        /// What is on disk (the last checkpoint, or that none was saved).
+        saved: String,
+    },
+    /// The update of a step made weights or optimiser moments NaN / infinite (a diverging
+    /// learning rate): nothing of that step is saved.
+    #[error("the update of step {step} made {tensors} non-finite (lr {lr:e}): the run diverged; it stopped without saving step {step}; {saved}. Lower optim.lr (or its warm-up, optim.warmup_ratio) and start again")]
+    NonFiniteWeights {
+        /// 1-indexed step.
+        step: u64,
+        /// How many tensors, and some names.
+        tensors: String,
+        /// The learning rate of the step.
+        lr: f64,
+        /// What is on disk (the last checkpoint, or that none was saved).
+        saved: String,
     },
     /// The data pipeline failed.
     #[error("data: {0}")]

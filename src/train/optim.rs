@@ -37,6 +37,14 @@ pub enum OptimError {
         /// What does not fit.
         msg: String,
     },
+    /// The state file could not be written.
+    #[error("{path}: {source}")]
+    Write {
+        /// The file.
+        path: String,
+        /// The cause.
+        source: std::io::Error,
+    },
     /// A hyper-parameter is invalid (names the key).
     #[error("invalid optimizer setting `{key}`: {msg}")]
     Config {
@@ -325,7 +333,10 @@ impl AdamW {
     /// Write the state to a safetensors file.
     pub fn save(&self, path: &Path) -> Result<()> {
         let t: HashMap<String, Tensor> = self.state_tensors()?.into_iter().collect();
-        candle_core::safetensors::save(&t, path)?;
+        crate::util::write_safetensors(path, &t, None).map_err(|source| OptimError::Write {
+            path: path.display().to_string(),
+            source,
+        })?;
         Ok(())
     }
 

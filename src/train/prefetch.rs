@@ -3,8 +3,13 @@
 //! model waits on data only when preparing a batch takes longer than a step. Batches are a pure
 //! function of their index, so a jump (resume, a restart) just re-aims the worker and discards
 //! what it had prepared; the numbers are exactly those of the synchronous source.
+//!
+//! Shutdown: the worker ends when either channel closes — the command channel (it waits on it
+//! before the first fetch) or the batch channel (it blocks on a full one). Dropping a
+//! `Prefetch` closes both before joining, so an error anywhere in the caller (even before the
+//! first fetch, or with zero steps to run) never leaves the join waiting.
 
-use std::sync::mpsc::{channel, sync_channel, Receiver, Sender};
+use std::sync::mpsc::{channel, sync_channel, Receiver, Sender, TryRecvError};
 use std::thread::JoinHandle;
 
 use candle_core::Tensor;
@@ -17,8 +22,8 @@ type Item<B> = (u64, Result<(B, Option<Tensor>), TrainError>);
 
 /// A [`BatchSource`] that prepares up to `depth` micro-batches ahead on a worker thread.
 pub struct Prefetch<B> {
-    cmd: Sender<u64>,
-    rx: Receiver<Item<B>>,
+    cmd: Option<Sender<u64>>,
+    rx: Option<Receiver<Item<B>>>,
     next: Option<u64>,
     worker: Option<JoinHandle<()>>,
 }
@@ -37,8 +42,12 @@ impl<B: Send + 'static> Prefetch<B> {
             .spawn(move || {
                 let Ok(mut cur) = cmd_rx.recv() else { return };
                 loop {
-                    while let Ok(i) = cmd_rx.try_recv() {
-                        cur = i;
+                    loop {
+                        match cmd_rx.try_recv() {
+                            Ok(i) => cur = i,
+                            Err(TryRecvError::Empty) => break,
+                            Err(TryRecvError::Disconnected) => return,
+                        }
                     }
                     let item = get(cur);
                     if tx.send((cur, item)).is_err() {
@@ -49,8 +58,8 @@ impl<B: Send + 'static> Prefetch<B> {
             })
             .expect("spawn the data thread");
         Self {
-            cmd,
-            rx,
+            cmd: Some(cmd),
+            rx: Some(rx),
             next: None,
             worker: Some(worker),
         }
@@ -58,14 +67,15 @@ impl<B: Send + 'static> Prefetch<B> {
 
     /// Micro-batch `index` (waits for the worker when it is not ready yet).
     pub fn fetch(&mut self, index: u64) -> Result<(B, Option<Tensor>), TrainError> {
+        let stopped = || TrainError::Data("the data thread stopped (panicked?)".into());
+        let (Some(cmd), Some(rx)) = (&self.cmd, &self.rx) else {
+            return Err(stopped());
+        };
         if self.next != Some(index) {
-            self.cmd
-                .send(index)
-                .map_err(|_| TrainError::Data("the data thread stopped".into()))?;
+            cmd.send(index).map_err(|_| stopped())?;
         }
         loop {
-            let (j, item) = self
-                .rx
+            let (j, item) = rx
                 .recv()
                 .map_err(|_| TrainError::Data("the data thread stopped (panicked?)".into()))?;
             if j == index {
@@ -78,9 +88,10 @@ impl<B: Send + 'static> Prefetch<B> {
 
 impl<B> Drop for Prefetch<B> {
     fn drop(&mut self) {
-        // closing the receiver ends the worker at its next send
-        let (_, dead) = sync_channel(0);
-        drop(std::mem::replace(&mut self.rx, dead));
+        // closing the command channel ends a worker waiting for its first index (or between
+        // batches); closing the batch channel ends one blocked on a full queue
+        drop(self.cmd.take());
+        drop(self.rx.take());
         if let Some(w) = self.worker.take() {
             let _ = w.join();
         }
@@ -109,6 +120,61 @@ mod tests {
         assert_eq!(p.fetch(42).unwrap().0, 420); // jump ahead
         assert_eq!(p.fetch(43).unwrap().0, 430);
         assert_eq!(p.fetch(1).unwrap().0, 10); // jump back
+    }
+
+    /// Dropping before any fetch (an error after the spawn, zero steps to run) must not wait
+    /// forever on the worker; neither must dropping with a full queue or mid-batch.
+    #[test]
+    fn drop_never_hangs() {
+        use std::time::{Duration, Instant};
+        let deadline = |f: Box<dyn FnOnce() + Send>| {
+            let (tx, rx) = channel();
+            std::thread::spawn(move || {
+                f();
+                let _ = tx.send(());
+            });
+            rx.recv_timeout(Duration::from_secs(20))
+                .expect("Prefetch::drop hung");
+        };
+        deadline(Box::new(|| {
+            let p: Prefetch<u64> = Prefetch::spawn(|i| Ok((i, None)), 2);
+            drop(p); // never fetched: the worker waits on the command channel
+        }));
+        deadline(Box::new(|| {
+            let mut p: Prefetch<u64> = Prefetch::spawn(|i| Ok((i, None)), 2);
+            p.fetch(0).unwrap();
+            std::thread::sleep(Duration::from_millis(50)); // the queue fills up
+            drop(p);
+        }));
+        deadline(Box::new(|| {
+            let mut p: Prefetch<u64> = Prefetch::spawn(
+                |i| {
+                    std::thread::sleep(Duration::from_millis(30));
+                    Ok((i, None))
+                },
+                1,
+            );
+            p.fetch(0).unwrap();
+            let t = Instant::now();
+            drop(p); // the worker is inside `get`: drop waits for that batch only
+            assert!(t.elapsed() < Duration::from_secs(5));
+        }));
+    }
+
+    #[test]
+    fn a_panicking_worker_is_an_error_not_a_hang() {
+        let mut p: Prefetch<u64> = Prefetch::spawn(
+            |i| {
+                if i == 1 {
+                    panic!("boom");
+                }
+                Ok((i, None))
+            },
+            1,
+        );
+        assert!(p.fetch(0).is_ok());
+        let e = p.fetch(1).unwrap_err().to_string();
+        assert!(e.contains("data thread stopped"), "{e}");
     }
 
     #[test]

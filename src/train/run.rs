@@ -76,7 +76,13 @@ impl RunDir {
     /// `checkpoints/last`; `Overwrite` removes the directory first. Returns the run dir and,
     /// for `Resume`, the checkpoint to continue from.
     pub fn open(root: &Path, mode: RunMode) -> Result<(Self, Option<PathBuf>), TrainError> {
-        let non_empty = root.exists() && fs::read_dir(root).map_err(io_err(root))?.next().is_some();
+        // an empty `checkpoints/` is what a start refused before training leaves: still empty
+        let empty_dir = |d: &Path| fs::read_dir(d).is_ok_and(|mut e| e.next().is_none());
+        let non_empty = root.exists()
+            && fs::read_dir(root)
+                .map_err(io_err(root))?
+                .flatten()
+                .any(|e| !(e.file_name() == "checkpoints" && empty_dir(&e.path())));
         let run = RunDir {
             root: root.to_path_buf(),
         };
@@ -88,9 +94,7 @@ impl RunDir {
                 fs::remove_dir_all(root).map_err(io_err(root))?;
                 None
             }
-            RunMode::Resume => Some(run.last_checkpoint().ok_or_else(|| {
-                TrainError::NoCheckpoint(root.join("checkpoints/last").display().to_string())
-            })?),
+            RunMode::Resume => Some(run.last_checkpoint().ok_or_else(|| run.why_no_last())?),
             _ => None,
         };
         fs::create_dir_all(root.join("checkpoints")).map_err(io_err(root))?;
@@ -162,6 +166,46 @@ impl RunDir {
         dir.join("model.safetensors").exists().then_some(dir)
     }
 
+    /// Why `checkpoints/last` gives no checkpoint: none was saved yet, or `last` points at a
+    /// missing or incomplete directory (then the intact checkpoints are listed).
+    fn why_no_last(&self) -> TrainError {
+        let ck = self.root.join("checkpoints");
+        let last = ck.join("last");
+        let Ok(target) = fs::read_link(&last) else {
+            if last.exists() {
+                return TrainError::Checkpoint(format!(
+                    "{} is not a symlink to a checkpoint directory; point it at one: \
+                     `ln -sfn NNNNNN {}`",
+                    last.display(),
+                    last.display()
+                ));
+            }
+            return TrainError::NoCheckpoint(last.display().to_string());
+        };
+        let mut intact: Vec<String> = fs::read_dir(&ck)
+            .into_iter()
+            .flatten()
+            .flatten()
+            .filter(|e| e.path().join("model.safetensors").is_file())
+            .filter_map(|e| e.file_name().to_str().map(String::from))
+            .filter(|n| !n.starts_with('.') && n != "last")
+            .collect();
+        intact.sort();
+        let fix = match intact.last() {
+            Some(n) => format!(
+                "point it at an intact one: `ln -sfn {n} {}` (checkpoints with weights: {})",
+                last.display(),
+                intact.join(", ")
+            ),
+            None => "no checkpoint with weights is left; start again with --overwrite".into(),
+        };
+        TrainError::Checkpoint(format!(
+            "{} points at {}, which is missing or has no model.safetensors; {fix}",
+            last.display(),
+            target.display()
+        ))
+    }
+
     /// Write `checkpoints/<step>/` (model tensors + training state) and point `last` at it.
     pub fn save_checkpoint(
         &self,
@@ -177,8 +221,8 @@ impl RunDir {
             fs::remove_dir_all(&tmp).map_err(io_err(&tmp))?;
         }
         fs::create_dir_all(tmp.join("training_state")).map_err(io_err(&tmp))?;
-        let m: HashMap<String, Tensor> = model.clone().into_iter().collect();
-        candle_core::safetensors::save(&m, tmp.join("model.safetensors"))?;
+        let mp = tmp.join("model.safetensors");
+        crate::util::write_safetensors(&mp, model, None).map_err(io_err(&mp))?;
         opt.save(&tmp.join("training_state/optimizer.safetensors"))?;
         let js = serde_json::to_vec_pretty(state).expect("state serialises");
         let sp = tmp.join("training_state/state.json");
@@ -217,6 +261,18 @@ pub struct LoadedCheckpoint {
     pub state: TrainingState,
 }
 
+/// Read a checkpoint's `training_state/state.json` only.
+pub fn read_state(dir: &Path) -> Result<TrainingState, TrainError> {
+    let sp = dir.join("training_state/state.json");
+    let text = fs::read_to_string(&sp).map_err(io_err(&sp))?;
+    serde_json::from_str(&text).map_err(|e| {
+        TrainError::Checkpoint(format!(
+            "{}: {e} (damaged?); point checkpoints/last at an earlier checkpoint",
+            sp.display()
+        ))
+    })
+}
+
 /// Read a checkpoint directory written by [`RunDir::save_checkpoint`].
 pub fn load_checkpoint(dir: &Path, device: &Device) -> Result<LoadedCheckpoint, TrainError> {
     let mp = dir.join("model.safetensors");
@@ -227,10 +283,7 @@ pub fn load_checkpoint(dir: &Path, device: &Device) -> Result<LoadedCheckpoint, 
     let op = dir.join("training_state/optimizer.safetensors");
     let optimizer = candle_core::safetensors::load(&op, device)
         .map_err(|e| TrainError::Checkpoint(format!("{}: {e}", op.display())))?;
-    let sp = dir.join("training_state/state.json");
-    let text = fs::read_to_string(&sp).map_err(io_err(&sp))?;
-    let state = serde_json::from_str(&text)
-        .map_err(|e| TrainError::Checkpoint(format!("{}: {e}", sp.display())))?;
+    let state = read_state(dir)?;
     Ok(LoadedCheckpoint {
         model,
         optimizer,

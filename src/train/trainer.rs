@@ -192,6 +192,22 @@ impl<'a, M: WorldActionModel> Trainer<'a, M> {
                 }
                 v.set(&t.to_dtype(v.dtype())?)?;
             }
+            let bad = crate::util::non_finite_names(
+                ck.model
+                    .iter()
+                    .map(|(k, t)| (k.as_str(), t))
+                    .chain(ck.optimizer.iter().map(|(k, t)| (k.as_str(), t))),
+            )?;
+            if !bad.is_empty() {
+                return Err(TrainError::Checkpoint(format!(
+                    "{}: {} hold NaN or infinite values (saved by a run that diverged); resume \
+                     from an earlier checkpoint (`ln -sfn NNNNNN {}`) or start again with a \
+                     lower optim.lr",
+                    dir.display(),
+                    crate::util::name_some(&bad, ck.model.len() + ck.optimizer.len()),
+                    dir.parent().map_or(dir.to_path_buf(), |p| p.join("last")).display()
+                )));
+            }
             opt.load_state(ck.optimizer, &dir.display().to_string())?;
             if ck.state.seed != cfg.seed || ck.state.schedule.2 != cfg.steps {
                 return Err(TrainError::Checkpoint(format!(
@@ -255,6 +271,31 @@ impl<'a, M: WorldActionModel> Trainer<'a, M> {
         }
     }
 
+    /// What a stopped run leaves on disk, for its message: the last checkpoint (always
+    /// finite: a step with non-finite weights is never saved) or that none was saved.
+    fn saved(&self) -> String {
+        match self.run.last_checkpoint() {
+            Some(dir) => {
+                let step = super::run::read_state(&dir).map_or_else(
+                    |_| String::new(),
+                    |s| format!(" (step {})", s.step),
+                );
+                format!(
+                    "the last checkpoint {}{step} is intact; `--resume` continues from it",
+                    dir.display()
+                )
+            }
+            None => "no checkpoint was saved yet".to_string(),
+        }
+    }
+
+    /// Make the run `steps` long (a resume allowed to change `train.steps`): the cosine
+    /// schedule over the new length from the current step on.
+    pub fn set_total_steps(&mut self, steps: u64) {
+        self.cfg.steps = steps;
+        self.schedule = CosineSchedule::new(self.opt.config(), steps);
+    }
+
     /// Write `checkpoints/<step>/` now.
     pub fn save(&self) -> Result<std::path::PathBuf, TrainError> {
         let tensors = Self::all_vars(self.model, self.params.as_ref())
@@ -303,6 +344,7 @@ impl<'a, M: WorldActionModel> Trainer<'a, M> {
                     components: format!(
                         "loss_total {total}, loss_video {v}, loss_action {a}, loss_align {al}"
                     ),
+                    saved: self.saved(),
                 });
             }
             loss += total / n as f64;
@@ -346,10 +388,26 @@ impl<'a, M: WorldActionModel> Trainer<'a, M> {
                 step: self.step + 1,
                 micro: n - 1,
                 components: format!("grad_norm {gn} (losses were finite: loss_total {loss})"),
+                saved: self.saved(),
             });
         }
         let lr = self.schedule.lr_at(self.step);
         self.opt.step(&grads, lr)?;
+        // the updated weights and moments, checked before anything can save them
+        let state = self.opt.state_tensors()?;
+        let named = vars
+            .iter()
+            .map(|(k, v)| (k.as_str(), v.as_tensor()))
+            .chain(state.iter().map(|(k, t)| (k.as_str(), t)));
+        let bad = crate::util::non_finite_names(named)?;
+        if !bad.is_empty() {
+            return Err(TrainError::NonFiniteWeights {
+                step: self.step + 1,
+                tensors: crate::util::name_some(&bad, vars.len() + state.len()),
+                lr,
+                saved: self.saved(),
+            });
+        }
         self.step += 1;
         Ok(StepMetrics {
             step: self.step,

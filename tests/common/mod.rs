@@ -148,3 +148,65 @@ pub fn export_last(run: &Path, out: &Path, extra: &[&str]) -> std::process::Outp
         .output()
         .unwrap()
 }
+
+/// Run `cmd` with a deadline: its output, or a panic (after killing it) when it runs past
+/// `secs` seconds — a hang is a test failure, not a stuck CI job.
+pub fn output_within(cmd: &mut std::process::Command, secs: u64) -> std::process::Output {
+    use std::io::Read;
+    use std::process::Stdio;
+    use std::time::{Duration, Instant};
+    let what = format!("{cmd:?}");
+    let mut child = cmd
+        .stdin(Stdio::null())
+        .stdout(Stdio::piped())
+        .stderr(Stdio::piped())
+        .spawn()
+        .unwrap_or_else(|e| panic!("{what}: {e}"));
+    let drain = |r: Option<Box<dyn Read + Send>>| {
+        std::thread::spawn(move || {
+            let mut v = vec![];
+            if let Some(mut r) = r {
+                let _ = r.read_to_end(&mut v);
+            }
+            v
+        })
+    };
+    let out = drain(child.stdout.take().map(|r| Box::new(r) as Box<dyn Read + Send>));
+    let err = drain(child.stderr.take().map(|r| Box::new(r) as Box<dyn Read + Send>));
+    let deadline = Instant::now() + Duration::from_secs(secs);
+    let status = loop {
+        if let Some(s) = child.try_wait().unwrap() {
+            break s;
+        }
+        if Instant::now() > deadline {
+            let _ = child.kill();
+            let _ = child.wait();
+            let e = String::from_utf8_lossy(&err.join().unwrap()).to_string();
+            panic!("{what} hung: killed after {secs} s\nstderr so far:\n{e}");
+        }
+        std::thread::sleep(Duration::from_millis(50));
+    };
+    std::process::Output {
+        status,
+        stdout: out.join().unwrap(),
+        stderr: err.join().unwrap(),
+    }
+}
+
+/// The `finetune --config configs/robust_tiny.yaml --progress none` command with one `--set`
+/// per entry of `sets`, then `extra` arguments (not started).
+pub fn finetune_tiny_cmd(sets: &[String], extra: &[&str]) -> std::process::Command {
+    let mut c = bin();
+    c.args([
+        "finetune",
+        "--config",
+        "configs/robust_tiny.yaml",
+        "--progress",
+        "none",
+    ]);
+    for s in sets {
+        c.args(["--set", s]);
+    }
+    c.args(extra);
+    c
+}

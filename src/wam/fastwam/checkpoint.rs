@@ -147,10 +147,7 @@ pub fn save_safetensors(tensors: &BTreeMap<String, Tensor>, path: &Path) -> Resu
         .iter()
         .map(|(k, v)| Ok((k.clone(), v.to_device(&Device::Cpu)?.contiguous()?)))
         .collect::<Result<_>>()?;
-    crate::util::atomic_write_with(path, |tmp| {
-        candle_core::safetensors::save(&map, tmp).map_err(std::io::Error::other)
-    })
-    .map_err(|source| WamError::Io {
+    crate::util::write_safetensors(path, &map, None).map_err(|source| WamError::Io {
         path: path.display().to_string(),
         source,
     })

@@ -243,6 +243,12 @@ pub fn rope_3d_split(head_dim: usize) -> Result<(usize, usize, usize)> {
 }
 
 impl FastWamConfig {
+    /// Pixel sides (the height, and the width of the cameras side by side) must be multiples of
+    /// this: the Wan2.2 VAE's ×16 spatial downsampling × the video DiT's spatial patch (2).
+    pub fn pixel_multiple(&self) -> usize {
+        16 * self.video_dit_config.patch_size[1].max(self.video_dit_config.patch_size[2])
+    }
+
     /// Parse YAML (unknown keys are errors).
     pub fn from_yaml_str(s: &str) -> Result<Self> {
         let cfg: Self = serde_yaml::from_str(s).map_err(|e| WamError::Config(e.to_string()))?;
