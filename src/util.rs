@@ -78,7 +78,7 @@ pub fn non_finite_names<'a>(
         if !t.dtype().is_float() || t.elem_count() == 0 {
             continue;
         }
-        let s = t.affine(0.0, 0.0)?.sum_all()?.to_dtype(candle_core::DType::F32)?;
+        let s = t.detach().affine(0.0, 0.0)?.sum_all()?.to_dtype(candle_core::DType::F32)?;
         names.push(k.to_string());
         sums.push(s.to_device(&candle_core::Device::Cpu)?);
     }

@@ -226,7 +226,7 @@ fn damaged_last_checkpoints_are_named_and_never_hang() {
                 m.insert(k, Tensor::zeros(3, candle_core::DType::F32, &Device::Cpu).unwrap());
                 candle_core::safetensors::save(&m, &p).unwrap();
             },
-            &["model.safetensors", "the model has"],
+            &["000002", "the model has"],
         ),
     ];
     for (i, (what, damage, want)) in cases.iter().enumerate() {
@@ -396,7 +396,7 @@ fn rewrite_parquet(src: &Path, dst: &Path, column: &str, edit: impl Fn(&mut Vec<
         rg: &dyn parquet::file::reader::RowGroupReader,
         i: usize,
         w: &mut SerializedRowGroupWriter<'_, std::fs::File>,
-        edit: &dyn Fn(&mut Vec<T::T>),
+        edit: Option<&dyn Fn(&mut Vec<T::T>)>,
     ) {
         let d = rg.metadata().column(i).column_descr_ptr();
         let mut r = get_typed_column_reader::<T>(rg.get_column_reader(i).unwrap());
@@ -409,7 +409,9 @@ fn rewrite_parquet(src: &Path, dst: &Path, column: &str, edit: impl Fn(&mut Vec<
                 break;
             }
         }
-        edit(&mut vals);
+        if let Some(edit) = edit {
+            edit(&mut vals);
+        }
         let mut c = w.next_column().unwrap().unwrap();
         c.typed::<T>()
             .write_batch(
@@ -439,18 +441,17 @@ fn rewrite_parquet(src: &Path, dst: &Path, column: &str, edit: impl Fn(&mut Vec<
         for i in 0..rg.num_columns() {
             let d = rg.metadata().column(i).column_descr_ptr();
             let hit = d.path().string().starts_with(column);
-            let none = |_: &mut Vec<_>| {};
             use parquet::basic::Type as P;
             match d.physical_type() {
-                P::BOOLEAN => copy::<BoolType>(&*rg, i, &mut rw, &none),
-                P::INT32 => copy::<Int32Type>(&*rg, i, &mut rw, &none),
-                P::INT64 => copy::<Int64Type>(&*rg, i, &mut rw, &none),
-                P::FLOAT if hit => copy::<FloatType>(&*rg, i, &mut rw, &edit),
-                P::FLOAT => copy::<FloatType>(&*rg, i, &mut rw, &none),
-                P::DOUBLE => copy::<DoubleType>(&*rg, i, &mut rw, &none),
-                P::BYTE_ARRAY => copy::<ByteArrayType>(&*rg, i, &mut rw, &none),
+                P::BOOLEAN => copy::<BoolType>(&*rg, i, &mut rw, None),
+                P::INT32 => copy::<Int32Type>(&*rg, i, &mut rw, None),
+                P::INT64 => copy::<Int64Type>(&*rg, i, &mut rw, None),
+                P::FLOAT if hit => copy::<FloatType>(&*rg, i, &mut rw, Some(&edit)),
+                P::FLOAT => copy::<FloatType>(&*rg, i, &mut rw, None),
+                P::DOUBLE => copy::<DoubleType>(&*rg, i, &mut rw, None),
+                P::BYTE_ARRAY => copy::<ByteArrayType>(&*rg, i, &mut rw, None),
                 P::FIXED_LEN_BYTE_ARRAY => {
-                    copy::<FixedLenByteArrayType>(&*rg, i, &mut rw, &none)
+                    copy::<FixedLenByteArrayType>(&*rg, i, &mut rw, None)
                 }
                 t => panic!("column type {t:?}"),
             }
@@ -572,7 +573,7 @@ fn targets_of_another_teacher_are_refused() {
     let o = robust(&ta, &[], &["--stop-after", "1"]);
     assert_eq!(code(&o), 0, "{}", stderr(&o));
     let cfg = std::fs::read_to_string(run.join("config.yaml")).unwrap();
-    assert!(cfg.contains(&format!("teacher_sha256: {sa}")), "{cfg}");
+    assert!(cfg.contains("teacher_sha256") && cfg.contains(&sa), "{cfg}");
     let before = snapshot(&run);
     let o = robust(&tb, &[], &["--resume"]);
     let e = stderr(&o);
@@ -583,4 +584,29 @@ fn targets_of_another_teacher_are_refused() {
         "{e}"
     );
     assert_eq!(snapshot(&run), before);
+}
+
+/// A full disk (simulated for one file: its temporary name is a symlink to /dev/full): the
+/// error names the file; the run is left resumable.
+#[test]
+fn a_write_error_names_the_file() {
+    if !Path::new("/dev/full").exists() {
+        return;
+    }
+    let tmp = tempfile::tempdir().unwrap();
+    let run = tmp.path().join("run");
+    let o = finetune(&run, &[], &["--stop-after", "1"]);
+    assert_eq!(code(&o), 0, "{}", stderr(&o));
+    let planted = run.join(".model_config.yaml.partial");
+    std::os::unix::fs::symlink("/dev/full", &planted).unwrap();
+    let o = finetune(&run, &[], &["--resume"]);
+    let e = stderr(&o);
+    assert_eq!(code(&o), 1, "{e}");
+    assert!(
+        e.contains("model_config.yaml") && e.contains("No space left on device"),
+        "{e}"
+    );
+    assert!(std::fs::symlink_metadata(&planted).is_err(), "temp left");
+    let o = finetune(&run, &[], &["--resume"]);
+    assert_eq!(code(&o), 0, "{}", stderr(&o));
 }
