@@ -78,7 +78,11 @@ pub fn non_finite_names<'a>(
         if !t.dtype().is_float() || t.elem_count() == 0 {
             continue;
         }
-        let s = t.detach().affine(0.0, 0.0)?.sum_all()?.to_dtype(candle_core::DType::F32)?;
+        let s = t
+            .detach()
+            .affine(0.0, 0.0)?
+            .sum_all()?
+            .to_dtype(candle_core::DType::F32)?;
         names.push(k.to_string());
         sums.push(s.to_device(&candle_core::Device::Cpu)?);
     }
@@ -367,7 +371,10 @@ mod tests {
         let meta = [("k".to_string(), "v".to_string())].into_iter().collect();
         write_safetensors(&p, [("a", &a), ("b", &b), ("c", &c)], Some(meta)).unwrap();
         let back = candle_core::safetensors::load(&p, &Device::Cpu).unwrap();
-        assert_eq!(back["a"].to_vec2::<f32>().unwrap(), a.to_vec2::<f32>().unwrap());
+        assert_eq!(
+            back["a"].to_vec2::<f32>().unwrap(),
+            a.to_vec2::<f32>().unwrap()
+        );
         assert_eq!(back["b"].to_vec1::<u8>().unwrap(), vec![7]);
         assert_eq!(back["c"].dtype(), candle_core::DType::BF16);
         let bytes = fs::read(&p).unwrap();
@@ -395,8 +402,9 @@ mod tests {
         let p = dir.path().join("m.safetensors");
         fs::write(&p, b"old").unwrap();
         std::os::unix::fs::symlink("/dev/full", partial_path(&p)).unwrap();
-        let t = candle_core::Tensor::zeros(4096, candle_core::DType::F32, &candle_core::Device::Cpu)
-            .unwrap();
+        let t =
+            candle_core::Tensor::zeros(4096, candle_core::DType::F32, &candle_core::Device::Cpu)
+                .unwrap();
         let e = write_safetensors(&p, [("t", &t)], None).unwrap_err();
         assert_eq!(e.kind(), io::ErrorKind::StorageFull, "{e}");
         assert_eq!(fs::read(&p).unwrap(), b"old");
@@ -433,7 +441,10 @@ mod tests {
             non_finite_names([("a", &a), ("b", &b), ("c", &c), ("i", &i), ("big", &big)]).unwrap();
         assert_eq!(n, vec!["b".to_string(), "c".to_string()]);
         let h = b.to_dtype(candle_core::DType::BF16).unwrap();
-        assert_eq!(non_finite_names([("h", &h)]).unwrap(), vec!["h".to_string()]);
+        assert_eq!(
+            non_finite_names([("h", &h)]).unwrap(),
+            vec!["h".to_string()]
+        );
         assert_eq!(name_some(&n, 5), "2 of 5 tensors (b, c)");
     }
 

@@ -106,7 +106,10 @@ fn zero_steps_left_and_resume_config_changes() {
     let o = finetune(&run, &[], &["--resume", "--stop-after", "1"]);
     let e = stderr(&o);
     assert_eq!(code(&o), 0, "{e}");
-    assert!(e.contains("nothing to do") && e.contains("--stop-after 1 is reached"), "{e}");
+    assert!(
+        e.contains("nothing to do") && e.contains("--stop-after 1 is reached"),
+        "{e}"
+    );
     assert_eq!(snapshot(&run), before, "a run with nothing to do changed");
     // --stop-after 0: a usage error, nothing created (was: hung forever)
     let fresh = tmp.path().join("fresh");
@@ -150,10 +153,17 @@ fn zero_steps_left_and_resume_config_changes() {
         "{e}"
     );
     assert_eq!(snapshot(&run), before);
-    let o = finetune(&run, &["train.steps=3", "optim.lr=1e-3"], &["--resume", "--allow-config-change", "train.steps"]);
+    let o = finetune(
+        &run,
+        &["train.steps=3", "optim.lr=1e-3"],
+        &["--resume", "--allow-config-change", "train.steps"],
+    );
     let e = stderr(&o);
     assert_eq!(code(&o), 1, "{e}");
-    assert!(e.contains("optim.lr") && !e.contains("train.steps: run"), "{e}");
+    assert!(
+        e.contains("optim.lr") && !e.contains("train.steps: run"),
+        "{e}"
+    );
     let o = finetune(
         &run,
         &["train.steps=3"],
@@ -223,7 +233,10 @@ fn damaged_last_checkpoints_are_named_and_never_hang() {
                 let (k, _) = m.iter().next().unwrap();
                 let mut m = m.clone();
                 let k = k.clone();
-                m.insert(k, Tensor::zeros(3, candle_core::DType::F32, &Device::Cpu).unwrap());
+                m.insert(
+                    k,
+                    Tensor::zeros(3, candle_core::DType::F32, &Device::Cpu).unwrap(),
+                );
                 candle_core::safetensors::save(&m, &p).unwrap();
             },
             &["000002", "the model has"],
@@ -332,7 +345,9 @@ fn export_and_predict_refuse_non_finite_weights_and_mixed_exports() {
     assert_eq!(code(&o), 0, "{}", stderr(&o));
     let nan = tmp.path().join("exp_nan");
     common::copy_dir(&exp, &nan).unwrap();
-    rewrite(&nan.join("model.safetensors"), |_, t| (t * f64::NAN).unwrap());
+    rewrite(&nan.join("model.safetensors"), |_, t| {
+        (t * f64::NAN).unwrap()
+    });
     let o = predict(&nan);
     let e = stderr(&o);
     assert_eq!(code(&o), 1, "{e}");
@@ -347,7 +362,10 @@ fn export_and_predict_refuse_non_finite_weights_and_mixed_exports() {
     let o = predict(&huge);
     let e = stderr(&o);
     assert_eq!(code(&o), 1, "{e}");
-    assert!(e.contains("non-finite values in its [8 x 4] action chunk"), "{e}");
+    assert!(
+        e.contains("non-finite values in its [8 x 4] action chunk"),
+        "{e}"
+    );
     assert!(!String::from_utf8_lossy(&o.stdout).contains("NaN"));
 
     // a baseline's weights beside a robust_wam.json: refused, not served as 0 queries
@@ -450,9 +468,7 @@ fn rewrite_parquet(src: &Path, dst: &Path, column: &str, edit: impl Fn(&mut Vec<
                 P::FLOAT => copy::<FloatType>(&*rg, i, &mut rw, None),
                 P::DOUBLE => copy::<DoubleType>(&*rg, i, &mut rw, None),
                 P::BYTE_ARRAY => copy::<ByteArrayType>(&*rg, i, &mut rw, None),
-                P::FIXED_LEN_BYTE_ARRAY => {
-                    copy::<FixedLenByteArrayType>(&*rg, i, &mut rw, None)
-                }
+                P::FIXED_LEN_BYTE_ARRAY => copy::<FixedLenByteArrayType>(&*rg, i, &mut rw, None),
                 t => panic!("column type {t:?}"),
             }
         }
@@ -496,7 +512,11 @@ fn a_nan_action_in_the_dataset_is_refused_at_start() {
     assert_eq!(snapshot(&ds), before);
     // the same run starts once the data is fixed, without --overwrite
     std::fs::copy(fixture.join("data/chunk-000/file-000.parquet"), &data).unwrap();
-    let o = finetune(&run, &[&format!("data.dataset={}", ds.display()), "train.steps=1"], &[]);
+    let o = finetune(
+        &run,
+        &[&format!("data.dataset={}", ds.display()), "train.steps=1"],
+        &[],
+    );
     assert_eq!(code(&o), 0, "{}", stderr(&o));
 }
 
@@ -565,7 +585,9 @@ fn targets_of_another_teacher_are_refused() {
     let e = stderr(&o);
     assert_eq!(code(&o), 1, "{e}");
     assert!(
-        e.contains("data.teacher_sha256") && e.contains(&sb) && e.contains("re-run extract-targets"),
+        e.contains("data.teacher_sha256")
+            && e.contains(&sb)
+            && e.contains("re-run extract-targets"),
         "{e}"
     );
     assert!(!run.exists());

@@ -251,8 +251,9 @@ impl Staging {
             std::fs::remove_dir(&self.out)
                 .with_context(|| format!("--out {} (not empty?)", self.out.display()))?;
         }
-        std::fs::rename(&self.dir, &self.out)
-            .with_context(|| format!("renaming {} to {}", self.dir.display(), self.out.display()))?;
+        std::fs::rename(&self.dir, &self.out).with_context(|| {
+            format!("renaming {} to {}", self.dir.display(), self.out.display())
+        })?;
         self.done = true;
         Ok(())
     }

@@ -116,13 +116,9 @@ pub fn run(args: FinetuneArgs) -> anyhow::Result<()> {
                 saved_path.display()
             )
         })?;
-        let changes = crate::train::compat::check(
-            &saved,
-            &cfg,
-            &args.allow_config_change,
-            &saved_path,
-        )
-        .map_err(anyhow::Error::msg)?;
+        let changes =
+            crate::train::compat::check(&saved, &cfg, &args.allow_config_change, &saved_path)
+                .map_err(anyhow::Error::msg)?;
         for c in &changes {
             eprintln!("resume: {} changes from {} to {}", c.key, c.was, c.now);
         }

@@ -255,10 +255,11 @@ mod tests {
         let b = tiny(&["train.steps=80", "train.save_every=5"]);
         let e = check(&a, &b, &[], Path::new("R/config.yaml")).unwrap_err();
         assert!(
-            e.contains("train.steps: run 40, now 80 (allowed with --allow-config-change train.steps)")
-                && e.contains(
-                    "pass --allow-config-change train.save_every --allow-config-change train.steps"
-                ),
+            e.contains(
+                "train.steps: run 40, now 80 (allowed with --allow-config-change train.steps)"
+            ) && e.contains(
+                "pass --allow-config-change train.save_every --allow-config-change train.steps"
+            ),
             "{e}"
         );
         let ok = check(

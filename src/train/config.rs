@@ -710,7 +710,9 @@ mod tests {
             .unwrap_err()
             .to_string();
         assert!(
-            e.contains("data.image_size") && e.contains("multiples of 32") && e.contains("[64, 64]"),
+            e.contains("data.image_size")
+                && e.contains("multiples of 32")
+                && e.contains("[64, 64]"),
             "{e}"
         );
         // the width counts side by side: 2 cameras × 48 = 96 = 3 × 32 is fine
@@ -780,7 +782,9 @@ mod tests {
             .unwrap_err()
             .to_string();
         assert!(
-            e.contains("data.teacher_sha256") && e.contains("sha256 t1") && e.contains("expects t2"),
+            e.contains("data.teacher_sha256")
+                && e.contains("sha256 t1")
+                && e.contains("expects t2"),
             "{e}"
         );
         tiny(&["data.teacher_sha256=t1"])

@@ -205,7 +205,9 @@ impl<'a, M: WorldActionModel> Trainer<'a, M> {
                      lower optim.lr",
                     dir.display(),
                     crate::util::name_some(&bad, ck.model.len() + ck.optimizer.len()),
-                    dir.parent().map_or(dir.to_path_buf(), |p| p.join("last")).display()
+                    dir.parent()
+                        .map_or(dir.to_path_buf(), |p| p.join("last"))
+                        .display()
                 )));
             }
             opt.load_state(ck.optimizer, &dir.display().to_string())?;
@@ -276,10 +278,8 @@ impl<'a, M: WorldActionModel> Trainer<'a, M> {
     fn saved(&self) -> String {
         match self.run.last_checkpoint() {
             Some(dir) => {
-                let step = super::run::read_state(&dir).map_or_else(
-                    |_| String::new(),
-                    |s| format!(" (step {})", s.step),
-                );
+                let step = super::run::read_state(&dir)
+                    .map_or_else(|_| String::new(), |s| format!(" (step {})", s.step));
                 format!(
                     "the last checkpoint {}{step} is intact; `--resume` continues from it",
                     dir.display()
