@@ -39,6 +39,8 @@ enum Command {
 impl Cli {
     /// Run the parsed subcommand.
     pub fn run(self) -> anyhow::Result<()> {
+        // a typo in the kernel switch is refused, not silently ignored
+        crate::nn::kernels::generic_from_env().map_err(anyhow::Error::msg)?;
         match self.command {
             Command::ExtractTargets(args) => extract_targets::run(args).map(|_| ()),
             Command::EncodeText(args) => encode_text::run(args).map(|_| ()),

@@ -11,13 +11,16 @@
 use std::path::PathBuf;
 
 use anyhow::Context;
+use candle_core::{Device, DeviceLocation};
 use clap::Args;
 
+use crate::nn::kernels;
 use crate::robust::fixture::ROBUST_CASES;
 use crate::text::fixture::{
     is_umt5_fixture, Check, Umt5Comparison, Umt5Fixture, Umt5Tolerances, UMT5_CASES,
 };
-use crate::wam::fastwam::fixture::{run_case, Comparison, CASES};
+use crate::util::parse_device;
+use crate::wam::fastwam::fixture::{run_case_on, Comparison, CASES};
 
 /// Which fixture layout `--fixture-dir` holds.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum)]
@@ -57,6 +60,10 @@ pub struct ParityArgs {
     /// Print every compared tensor (default: outputs, gradients summarised).
     #[arg(long)]
     pub verbose: bool,
+    /// Where the models run: cpu, cuda, cuda:N or metal (the reference tensors are compared
+    /// on the host). A GPU runs the device-generic kernels (docs/gpu.md).
+    #[arg(long, default_value = "cpu")]
+    pub device: String,
 }
 
 /// Run the command.
@@ -66,14 +73,29 @@ pub fn run(args: ParityArgs) -> anyhow::Result<()> {
         Family::Fastwam => false,
         Family::Auto => is_umt5_fixture(&args.fixture_dir),
     };
+    let device = parse_device(&args.device)?;
+    println!(
+        "device {}; kernels: {}",
+        device_label(&device),
+        kernels::describe(&device)
+    );
     if umt5 {
-        run_umt5(&args)
+        run_umt5(&args, &device)
     } else {
-        run_fastwam(&args)
+        run_fastwam(&args, &device)
     }
 }
 
-fn run_fastwam(args: &ParityArgs) -> anyhow::Result<()> {
+/// `cpu`, `cuda:N` or `metal:N` for the output header.
+fn device_label(device: &Device) -> String {
+    match device.location() {
+        DeviceLocation::Cpu => "cpu".into(),
+        DeviceLocation::Cuda { gpu_id } => format!("cuda:{gpu_id}"),
+        DeviceLocation::Metal { gpu_id } => format!("metal:{gpu_id}"),
+    }
+}
+
+fn run_fastwam(args: &ParityArgs, device: &Device) -> anyhow::Result<()> {
     let cases: Vec<&str> = if args.case == "all" {
         CASES.iter().chain(ROBUST_CASES).copied().collect()
     } else {
@@ -82,10 +104,11 @@ fn run_fastwam(args: &ParityArgs) -> anyhow::Result<()> {
     let mut failed = vec![];
     for case in cases {
         let res = if ROBUST_CASES.contains(&case) {
-            crate::robust::fixture::run_case(&args.fixture_dir, case, args.tolerance)
+            crate::robust::fixture::run_case_on(&args.fixture_dir, case, args.tolerance, device)
                 .map_err(anyhow::Error::from)
         } else {
-            run_case(&args.fixture_dir, case, args.tolerance).map_err(anyhow::Error::from)
+            run_case_on(&args.fixture_dir, case, args.tolerance, device)
+                .map_err(anyhow::Error::from)
         }
         .with_context(|| format!("parity case `{case}` in {}", args.fixture_dir.display()))?;
         println!("case {case} (tolerance {:.0e}):", args.tolerance);
@@ -149,7 +172,7 @@ fn run_fastwam(args: &ParityArgs) -> anyhow::Result<()> {
     Ok(())
 }
 
-fn run_umt5(args: &ParityArgs) -> anyhow::Result<()> {
+fn run_umt5(args: &ParityArgs, device: &Device) -> anyhow::Result<()> {
     let dir = &args.fixture_dir;
     let cases: Vec<&str> = if args.case == "all" {
         UMT5_CASES.to_vec()
@@ -166,7 +189,7 @@ fn run_umt5(args: &ParityArgs) -> anyhow::Result<()> {
         f32: args.tolerance,
         bf16: args.bf16_tolerance,
     };
-    let fx = Umt5Fixture::open(dir)
+    let fx = Umt5Fixture::open_on(dir, device)
         .with_context(|| format!("opening the umT5 fixture {}", dir.display()))?;
     println!(
         "umT5 fixture {} (pass: max_abs ≤ f32 {:.0e}, bf16 {:.0e}; exact = equal)",

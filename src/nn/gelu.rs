@@ -12,9 +12,10 @@
 //! y' = 0.5·tanh(u) + (0.0535161·x³ + 0.398942·x)·(1 − tanh²(u)) + 0.5,  u = 0.0356774·x³ + 0.797885·x
 //! ```
 //!
-//! Other dtypes and devices use `Tensor::gelu` unchanged.
+//! Other dtypes and devices, and every call while the generic path is forced
+//! ([`super::kernels`]), use `Tensor::gelu` (same formula, candle's own backward).
 
-use candle_core::{CpuStorage, CustomOp1, CustomOp2, DType, Layout, Result, Shape, Tensor};
+use candle_core::{CpuStorage, CustomOp1, CustomOp2, Layout, Result, Shape, Tensor};
 use rayon::prelude::*;
 
 /// √(2/π) as candle's `Gelu` op uses it.
@@ -106,13 +107,13 @@ impl CustomOp2 for GeluTanhGrad {
     }
 }
 
-/// Tanh-approximation GELU with a fused backward on CPU f32 (any other dtype or device:
-/// `Tensor::gelu`, same formula).
+/// Tanh-approximation GELU with a fused backward on CPU f32 (any other dtype or device, or the
+/// generic path forced: `Tensor::gelu`, same formula, differentiable).
 ///
 /// # Shapes
 /// any → same.
 pub fn gelu_tanh(x: &Tensor) -> Result<Tensor> {
-    if x.dtype() != DType::F32 || !x.device().is_cpu() {
+    if !super::kernels::use_fast_cpu(x.device(), x.dtype()) {
         return x.gelu();
     }
     x.contiguous()?.apply_op1(GeluTanh)
@@ -121,7 +122,7 @@ pub fn gelu_tanh(x: &Tensor) -> Result<Tensor> {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use candle_core::{Device, Var};
+    use candle_core::{DType, Device, Var};
 
     #[test]
     fn matches_candle_gelu_forward_and_backward() {
@@ -172,5 +173,48 @@ mod tests {
             .to_scalar::<f32>()
             .unwrap();
         assert_eq!(e, 0.0);
+    }
+
+    /// The generic path (every non-CPU device, bf16, or forced) is differentiable: the forced
+    /// f32 path gives the fused path's gradient, and bf16 gets one too.
+    #[test]
+    fn generic_path_has_a_backward() {
+        let dev = Device::Cpu;
+        let vals: Vec<f32> = (0..512).map(|i| (i as f32 - 256.0) * 0.02).collect();
+        let grad_of = |x: &Var| {
+            let g = gelu_tanh(x.as_tensor())
+                .unwrap()
+                .sum_all()
+                .unwrap()
+                .backward()
+                .unwrap();
+            g.get(x.as_tensor())
+                .expect("a gradient")
+                .to_dtype(DType::F32)
+                .unwrap()
+        };
+        let x = Var::from_tensor(&Tensor::new(vals.as_slice(), &dev).unwrap()).unwrap();
+        let fused = grad_of(&x);
+        let generic = crate::nn::kernels::with_generic_kernels(|| grad_of(&x));
+        let d = (&fused - &generic)
+            .unwrap()
+            .abs()
+            .unwrap()
+            .max_all()
+            .unwrap()
+            .to_scalar::<f32>()
+            .unwrap();
+        assert!(d < 1e-6, "fused vs generic gradient {d}");
+        let xb = Var::from_tensor(&x.as_tensor().to_dtype(DType::BF16).unwrap()).unwrap();
+        let gb = grad_of(&xb);
+        let d = (&fused - &gb)
+            .unwrap()
+            .abs()
+            .unwrap()
+            .max_all()
+            .unwrap()
+            .to_scalar::<f32>()
+            .unwrap();
+        assert!(d < 2e-2, "bf16 gradient off by {d}");
     }
 }

@@ -7,7 +7,7 @@
 use std::collections::BTreeMap;
 use std::path::Path;
 
-use candle_core::{DType, Tensor};
+use candle_core::{DType, Device, Tensor};
 
 use super::{Ablation, Result, RobustConfig, RobustError, RobustParams};
 use crate::wam::fastwam::fixture::{compare, Comparison, FixtureCase};
@@ -49,14 +49,19 @@ pub fn case_config(json: &serde_json::Value) -> Result<RobustConfig> {
     })
 }
 
-/// Run a Robust-WAM case; `tol` is atol = rtol for every tensor.
+/// Run a Robust-WAM case on the CPU; `tol` is atol = rtol for every tensor.
 pub fn run_case(dir: &Path, case: &str, tol: f64) -> Result<Vec<Comparison>> {
+    run_case_on(dir, case, tol, &Device::Cpu)
+}
+
+/// [`run_case`] with the model, queries, head and case tensors on `device`.
+pub fn run_case_on(dir: &Path, case: &str, tol: f64, device: &Device) -> Result<Vec<Comparison>> {
     if !ROBUST_CASES.contains(&case) {
         return Err(bad(format!(
             "unknown Robust-WAM case `{case}`; known: {ROBUST_CASES:?}"
         )));
     }
-    let fx = FixtureCase::load(dir, case)?;
+    let fx = FixtureCase::load_on(dir, case, device)?;
     let model = fx.model()?;
     let cfg = case_config(&fx.json)?;
     cfg.validate()?;
@@ -123,7 +128,7 @@ pub fn run_case(dir: &Path, case: &str, tol: f64) -> Result<Vec<Comparison>> {
         sq += super::scalar_f64(&g.sqr()?.sum_all()?)?;
         push(&format!("grad.{k}"), g)?;
     }
-    let gn = Tensor::new(sq.sqrt() as f32, &candle_core::Device::Cpu)?;
+    let gn = Tensor::new(sq.sqrt() as f32, &Device::Cpu)?;
     push("output.grad_global_norm", &gn)?;
     Ok(res)
 }

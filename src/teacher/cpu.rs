@@ -4,7 +4,9 @@
 //! kernels fuse the bias adds, activations, LayerScale and residuals into single parallel
 //! passes, and run attention per (image, head) in parallel with the `gemm` crate (the same
 //! GEMM candle uses), so neither q/k/v nor the output is ever permuted through memory.
-//! Every kernel takes and returns contiguous row-major CPU f32 tensors.
+//! Every kernel takes and returns contiguous row-major CPU f32 tensors. `Dinov3Vit` runs them
+//! only where [`crate::nn::kernels::use_fast_cpu`] allows (CPU, f32, generic path not forced);
+//! its `layer_generic` is the candle-ops path every other device and dtype takes.
 
 use candle_core::{bail, CpuStorage, Device, Result, Storage, Tensor};
 use rayon::prelude::*;

@@ -641,17 +641,12 @@ pub struct Dinov3Vit {
     norm: Norm,
     device: Device,
     dtype: DType,
-    fast: bool,
+    kernels: Kernels,
 }
 
-/// Which forward implementation to use.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
-pub enum Kernels {
-    /// Fused CPU f32 kernels when the model is on CPU in f32, candle ops otherwise.
-    Auto,
-    /// candle ops only (runs on every device and dtype).
-    Generic,
-}
+/// Which forward implementation to use (chosen per model here, and process-wide through
+/// [`crate::nn::kernels`]).
+pub use crate::nn::kernels::Kernels;
 
 impl Dinov3Vit {
     /// Build from strictly loaded weights ([`load_weights`]).
@@ -679,7 +674,6 @@ impl Dinov3Vit {
             .map(|l| Layer::new(&mut w, &cfg, l))
             .collect::<Result<Vec<_>>>()?;
         let norm = Norm::new(&mut w, "norm", cfg.layer_norm_eps)?;
-        let fast = device.is_cpu() && dtype == DType::F32;
         Ok(Self {
             cfg,
             cls_token,
@@ -689,7 +683,7 @@ impl Dinov3Vit {
             norm,
             device: device.clone(),
             dtype,
-            fast,
+            kernels: Kernels::Auto,
         })
     }
 
@@ -705,9 +699,16 @@ impl Dinov3Vit {
         Self::new(cfg, w, weights_path, device, dtype)
     }
 
-    /// Choose the kernels (the fused CPU kernels are used only for CPU f32 anyway).
+    /// Choose the kernels: [`Kernels::Generic`] always runs candle ops; [`Kernels::Auto`] runs
+    /// the fused CPU kernels when [`crate::nn::kernels::use_fast_cpu`] allows it (CPU, f32, the
+    /// generic path not forced).
     pub fn set_kernels(&mut self, k: Kernels) {
-        self.fast = k == Kernels::Auto && self.device.is_cpu() && self.dtype == DType::F32;
+        self.kernels = k;
+    }
+
+    /// Whether this forward runs the fused CPU kernels.
+    fn fast(&self) -> bool {
+        self.kernels == Kernels::Auto && crate::nn::kernels::use_fast_cpu(&self.device, self.dtype)
     }
 
     /// The config.
@@ -890,7 +891,8 @@ impl Dinov3Vit {
             hidden.push(xs.clone());
         }
         let (cos, sin) = rope_tables(&self.cfg, nh, nw); // [n, hd] each
-        if self.fast {
+        let fast = self.fast();
+        if fast {
             for layer in &self.layers {
                 xs = self.layer_fast(layer, &xs, &cos, &sin)?;
                 if keep_hidden {
@@ -918,7 +920,7 @@ impl Dinov3Vit {
                 }
             }
         }
-        let last = self.norm.forward(&xs, self.fast)?; // [b, t, d]
+        let last = self.norm.forward(&xs, fast)?; // [b, t, d]
         let pooler = last.i((.., 0, ..))?.contiguous()?; // [b, d]
         debug_assert_eq!(last.dims(), &[b, t, d]);
         Ok((last, pooler, hidden))

@@ -102,12 +102,19 @@ pub struct Umt5Fixture {
     tokenizer: Umt5Tokenizer,
     f32: Umt5Encoder,
     bf16: Option<Umt5Encoder>,
+    /// Where the encoders run (the reference tensors stay on the CPU).
+    device: Device,
 }
 
 impl Umt5Fixture {
     /// Open the fixture in `dir` (CPU). `model_bf16.safetensors` is optional; without it the
     /// bf16 comparisons are skipped.
     pub fn open(dir: &Path) -> Result<Self, TextError> {
+        Self::open_on(dir, &Device::Cpu)
+    }
+
+    /// [`Self::open`] with the f32 and bf16 encoders on `device`.
+    pub fn open_on(dir: &Path, device: &Device) -> Result<Self, TextError> {
         for m in MARKERS {
             if !dir.join(m).exists() {
                 return Err(TextError::NotFound {
@@ -133,11 +140,10 @@ impl Umt5Fixture {
                 prompts_path.display()
             ))
         })?;
-        let f32 =
-            Umt5Weights::open(&dir.join("model.safetensors"))?.load(DType::F32, &Device::Cpu)?;
+        let f32 = Umt5Weights::open(&dir.join("model.safetensors"))?.load(DType::F32, device)?;
         let bf16_path = dir.join("model_bf16.safetensors");
         let bf16 = if bf16_path.is_file() {
-            Some(Umt5Weights::open(&bf16_path)?.load(DType::BF16, &Device::Cpu)?)
+            Some(Umt5Weights::open(&bf16_path)?.load(DType::BF16, device)?)
         } else {
             None
         };
@@ -150,6 +156,7 @@ impl Umt5Fixture {
             tokenizer,
             f32,
             bf16,
+            device: device.clone(),
         })
     }
 
@@ -233,6 +240,9 @@ impl Runner<'_> {
                 .cloned();
             (ids, mask)
         };
+        let dev = &self.fx.device;
+        let ids = ids.to_device(dev)?;
+        let mask = mask.map(|m| m.to_device(dev)).transpose()?;
         let (hidden, states) = self.fx.f32.forward_hidden_states(&ids, mask.as_ref())?; // [b, l, d]
         self.push(
             Check::F32,

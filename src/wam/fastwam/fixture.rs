@@ -73,11 +73,18 @@ pub struct FixtureCase {
     pub tensors: HashMap<String, Tensor>,
     /// The weights file path.
     pub weights_path: PathBuf,
+    /// Where the case tensors live and the models run.
+    pub device: Device,
 }
 
 impl FixtureCase {
-    /// Read `<dir>/<case>.json` and `<dir>/<case>.safetensors`.
+    /// Read `<dir>/<case>.json` and `<dir>/<case>.safetensors` (CPU).
     pub fn load(dir: &Path, case: &str) -> Result<Self> {
+        Self::load_on(dir, case, &Device::Cpu)
+    }
+
+    /// [`Self::load`] with the case tensors on `device` (models built from it run there).
+    pub fn load_on(dir: &Path, case: &str, device: &Device) -> Result<Self> {
         let jp = dir.join(format!("{case}.json"));
         let sp = dir.join(format!("{case}.safetensors"));
         let js = std::fs::read_to_string(&jp).map_err(|source| WamError::Io {
@@ -86,12 +93,11 @@ impl FixtureCase {
         })?;
         let json: serde_json::Value = serde_json::from_str(&js)
             .map_err(|e| WamError::Config(format!("{}: {e}", jp.display())))?;
-        let tensors = candle_core::safetensors::load(&sp, &Device::Cpu).map_err(|e| {
-            WamError::Checkpoint {
+        let tensors =
+            candle_core::safetensors::load(&sp, device).map_err(|e| WamError::Checkpoint {
                 path: sp.display().to_string(),
                 msg: e.to_string(),
-            }
-        })?;
+            })?;
         let config = if json.get("video_dit_config").is_some() {
             Some(FastWamConfig::from_fixture_json(&json)?)
         } else {
@@ -103,6 +109,7 @@ impl FixtureCase {
             json,
             tensors,
             weights_path: dir.join("fastwam_weights.safetensors"),
+            device: device.clone(),
         })
     }
 
@@ -132,16 +139,45 @@ impl FixtureCase {
         })
     }
 
-    /// Load the shared weights into a model (f32, CPU).
+    /// Load the shared weights into a model (f32, on the case's device).
     pub fn model(&self) -> Result<FastWam> {
         let ck = super::checkpoint::read_checkpoint(&self.weights_path)?;
         FastWam::from_tensors(
             self.dit_config()?,
             ck.tensors,
             &self.weights_path.display().to_string(),
-            &Device::Cpu,
+            &self.device,
             DType::F32,
         )
+    }
+
+    /// The `vae_encode` case's encoder: its `vae_config` and `model.*` weights, on the case's
+    /// device.
+    pub fn vae_encoder(&self) -> Result<super::vae::WanVaeEncoder> {
+        use super::vae::{VaeConfig, WanVaeEncoder};
+        let vc = &self.json["vae_config"];
+        let num = |k: &str| -> Result<usize> {
+            vc.get(k)
+                .and_then(|v| v.as_u64())
+                .map(|v| v as usize)
+                .ok_or_else(|| WamError::Config(format!("vae_encode.json: vae_config.{k} missing")))
+        };
+        let cfg = VaeConfig {
+            dim: num("dim")?,
+            z_dim: num("z_dim")?,
+            dim_mult: serde_json::from_value(vc["dim_mult"].clone())
+                .map_err(|e| WamError::Config(format!("vae_config.dim_mult: {e}")))?,
+            num_res_blocks: num("num_res_blocks")?,
+            temperal_downsample: serde_json::from_value(vc["temperal_downsample"].clone())
+                .map_err(|e| WamError::Config(format!("vae_config.temperal_downsample: {e}")))?,
+        };
+        let weights: HashMap<String, Tensor> = self
+            .tensors
+            .iter()
+            .filter(|(k, _)| k.starts_with("model."))
+            .map(|(k, v)| (k.clone(), v.clone()))
+            .collect();
+        WanVaeEncoder::from_tensors(&cfg, weights, "vae_encode.safetensors", &self.device)
     }
 
     /// [`Self::model`], panicking with the error (for tests).
@@ -179,13 +215,19 @@ pub const CASES: &[&str] = &[
     "vae_encode",
 ];
 
-/// Run a case and compare every output (and, for `training_loss`, every gradient).
+/// Run a case on the CPU and compare every output (and, for `training_loss`, every gradient).
 pub fn run_case(dir: &Path, case: &str, tol: f64) -> Result<Vec<Comparison>> {
+    run_case_on(dir, case, tol, &Device::Cpu)
+}
+
+/// [`run_case`] with the model and the case tensors on `device`.
+pub fn run_case_on(dir: &Path, case: &str, tol: f64, device: &Device) -> Result<Vec<Comparison>> {
+    let load = || FixtureCase::load_on(dir, case, device);
     match case {
-        "mot_forward" => run_mot_forward(&FixtureCase::load(dir, case)?, tol),
-        "training_loss" => run_training_loss(&FixtureCase::load(dir, case)?, tol),
-        "action_sampling" => run_action_sampling(&FixtureCase::load(dir, case)?, tol),
-        "vae_encode" => run_vae_encode(&FixtureCase::load(dir, case)?, tol),
+        "mot_forward" => run_mot_forward(&load()?, tol),
+        "training_loss" => run_training_loss(&load()?, tol),
+        "action_sampling" => run_action_sampling(&load()?, tol),
+        "vae_encode" => run_vae_encode(&load()?, tol),
         "robust_training_loss" | "robust_ablation_no_temporal_pe" => Err(WamError::Input(format!(
             "case `{case}` checks the Robust-WAM objective (queries + alignment head), which the \
              Robust-WAM stage runs; this command runs the FastWAM cases {CASES:?}"
@@ -375,30 +417,8 @@ fn run_action_sampling(fx: &FixtureCase, tol: f64) -> Result<Vec<Comparison>> {
 }
 
 fn run_vae_encode(fx: &FixtureCase, tol: f64) -> Result<Vec<Comparison>> {
-    use super::vae::{VaeConfig, WanVaeEncoder, LATENTS_MEAN, LATENTS_STD};
-    let vc = &fx.json["vae_config"];
-    let num = |k: &str| -> Result<usize> {
-        vc.get(k)
-            .and_then(|v| v.as_u64())
-            .map(|v| v as usize)
-            .ok_or_else(|| WamError::Config(format!("vae_encode.json: vae_config.{k} missing")))
-    };
-    let cfg = VaeConfig {
-        dim: num("dim")?,
-        z_dim: num("z_dim")?,
-        dim_mult: serde_json::from_value(vc["dim_mult"].clone())
-            .map_err(|e| WamError::Config(format!("vae_config.dim_mult: {e}")))?,
-        num_res_blocks: num("num_res_blocks")?,
-        temperal_downsample: serde_json::from_value(vc["temperal_downsample"].clone())
-            .map_err(|e| WamError::Config(format!("vae_config.temperal_downsample: {e}")))?,
-    };
-    let weights: HashMap<String, Tensor> = fx
-        .tensors
-        .iter()
-        .filter(|(k, _)| k.starts_with("model."))
-        .map(|(k, v)| (k.clone(), v.clone()))
-        .collect();
-    let enc = WanVaeEncoder::from_tensors(&cfg, weights, "vae_encode.safetensors", &Device::Cpu)?;
+    use super::vae::{LATENTS_MEAN, LATENTS_STD};
+    let enc = fx.vae_encoder()?;
     let out = enc.encode(fx.get("input.video")?)?;
     let img = enc.encode_image(fx.get("input.image")?)?;
     let dev = Device::Cpu;

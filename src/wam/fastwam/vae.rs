@@ -18,6 +18,7 @@ use candle_core::{DType, Device, Result, Tensor, D};
 use candle_nn::VarBuilder;
 use serde::{Deserialize, Serialize};
 
+use crate::nn::kernels;
 use crate::wam::fastwam::checkpoint::check_strict;
 use crate::wam::WamError;
 
@@ -182,7 +183,8 @@ impl CausalConv3d {
 }
 
 /// `y[t] = Σ_dt conv2d(x[stride·t + dt], W[:, :, dt]) + b` over a time-padded input:
-/// [`conv3d_gemm`] on the CPU in f32, [`conv3d_per_tap`] elsewhere.
+/// [`conv3d_gemm`] on the CPU in f32, [`conv3d_per_tap`] elsewhere (and whenever the generic
+/// path is forced, [`crate::nn::kernels`]).
 ///
 /// # Shapes
 /// `xs [B, I, T, H, W]`, `weight [O, I, kt, kh, kw]` → `[B, O, (T−kt)/stride+1, H', W']`.
@@ -195,7 +197,7 @@ fn time_taps_conv(
     stride: usize,
 ) -> Result<Tensor> {
     let o = weight.dim(0)?;
-    let y = if xs.device().is_cpu() && xs.dtype() == DType::F32 {
+    let y = if kernels::use_fast_cpu(xs.device(), xs.dtype()) {
         conv3d_gemm(xs, weight, t_stride, pad, stride)?
     } else {
         conv3d_per_tap(xs, weight, t_stride, pad, stride)?
@@ -244,13 +246,13 @@ fn conv3d_per_tap(
 /// Elements of one im2col chunk (256 MB of f32): bounds the memory of [`conv2d_gemm`].
 const IM2COL_CHUNK: usize = 64 << 20;
 
-/// 2-D convolution (no bias, dilation 1): [`conv3d_gemm`] with one time tap on the CPU,
-/// `Tensor::conv2d` elsewhere.
+/// 2-D convolution (no bias, dilation 1): [`conv3d_gemm`] with one time tap on the CPU in f32,
+/// `Tensor::conv2d` elsewhere (and whenever the generic path is forced).
 ///
 /// # Shapes
 /// `xs [N, C, H, W]`, `k [O, C, kh, kw]` → `[N, O, (H + 2p − kh)/s + 1, (W + 2p − kw)/s + 1]`.
 fn conv2d_gemm(xs: &Tensor, k: &Tensor, pad: usize, stride: usize) -> Result<Tensor> {
-    if !xs.device().is_cpu() || xs.dtype() != DType::F32 {
+    if !kernels::use_fast_cpu(xs.device(), xs.dtype()) {
         return xs.conv2d(k, pad, stride, 1, 1);
     }
     conv3d_gemm(&xs.unsqueeze(2)?, &k.unsqueeze(2)?, 1, pad, stride)?.squeeze(2)
