@@ -225,7 +225,7 @@ export ROBUST_WAM_GENERIC_KERNELS=${ROBUST_WAM_GENERIC_KERNELS:-0}
 
 # --- 1. parity -------------------------------------------------------------------------------
 parity_summary() {
-    grep -E '^(device|case|  PASS|  FAIL|umT5)' "$WORK/$1.out" | sed 's/^/    /' | tee -a "$RESULTS" >/dev/null
+    grep -E '^(device|case|  PASS|  FAIL|umT5|worst)' "$WORK/$1.out" | sed 's/^/    /' | tee -a "$RESULTS" >/dev/null
     # the worst max_abs over every row (third from last in both layouts' rows)
     local worst
     worst=$(awk '$NF=="yes" || $NF=="NO" {print $(NF-2)}' "$WORK/$1.out" | sort -g | tail -1)
