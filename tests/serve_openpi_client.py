@@ -136,6 +136,17 @@ try:
 except RuntimeError as e:
     assert "observation/image" in str(e), str(e)
 
+# An observation over the server's message limit (8 MiB by default): refused unread, with the
+# reason in the error frame, then close 1009.
+huge = libero_obs(0)
+huge["observation/image"] = np.zeros((1800, 1800, 3), dtype=np.uint8)  # 9.7 MB
+try:
+    wcp.WebsocketClientPolicy(host=host, port=port).infer(huge)
+    raise AssertionError("a 9.7 MB observation was answered")
+except RuntimeError as e:
+    assert "over this server's limit of 8388608 bytes" in str(e), str(e)
+    assert "--max-message-mib" in str(e), str(e)
+
 # A fresh client still gets served.
 client2 = wcp.WebsocketClientPolicy(host=host, port=port)
 out = client2.infer(libero_obs(1))

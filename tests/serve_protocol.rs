@@ -273,7 +273,6 @@ fn bad_requests_get_a_text_frame_and_close_1011_and_the_server_keeps_serving() {
             Message::binary(encode(&Value::Array(vec![]))),
             "expected a map",
         ),
-        (Message::text("hello"), "text frame"),
         (
             request(vec![(
                 "x",
@@ -298,6 +297,17 @@ fn bad_requests_get_a_text_frame_and_close_1011_and_the_server_keeps_serving() {
         let (mut ws, _) = connect(&srv.url());
         ws.send(msg).unwrap();
         expect_refusal(&mut ws, needle);
+    }
+    // A text frame is an openpi protocol violation: the reason, then 1008 (policy violation).
+    let (mut ws, _) = connect(&srv.url());
+    ws.send(Message::text("hello")).unwrap();
+    match ws.read().unwrap() {
+        Message::Text(t) => assert!(t.contains("text frame"), "{t}"),
+        other => panic!("expected a text error frame, got {other:?}"),
+    }
+    match ws.read() {
+        Ok(Message::Close(Some(frame))) => assert_eq!(frame.code, CloseCode::Policy),
+        other => panic!("expected close 1008, got {other:?}"),
     }
     // The server still answers, including after its policy panicked.
     let (mut ws, _) = connect(&srv.url());
@@ -450,7 +460,12 @@ fn a_client_that_leaves_mid_request_does_not_disturb_others() {
 
 #[test]
 fn large_messages_over_tungstenite_default_frame_limit_are_accepted() {
-    let srv = start();
+    // Over the default limit (8 MiB) too: --max-message-mib 32.
+    let config = ServeConfig {
+        max_message_bytes: Some(32 << 20),
+        ..ServeConfig::default()
+    };
+    let srv = start_with(config, Duration::ZERO);
     let (mut ws, _) = connect(&srv.url());
     let n = 20 << 20; // 20 MiB of uint8, over tungstenite's 16 MiB frame default
     let data: Vec<u8> = (0..n).map(|i| (i % 251) as u8).collect();

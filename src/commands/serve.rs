@@ -6,12 +6,14 @@
 use std::path::PathBuf;
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::Arc;
+use std::time::Duration;
 
 use anyhow::{bail, Context};
 use clap::Args;
 
 use crate::commands::predict::{load_policy, PolicyArgs};
 use crate::serve::adapter::PolicyServer;
+use crate::serve::server::DEFAULT_MAX_CONNECTIONS;
 use crate::serve::{BoxError, ObsMapping, ServeConfig, Server};
 use crate::util::parse_device;
 
@@ -49,9 +51,16 @@ pub struct ServeArgs {
     /// Require `Authorization: Api-Key KEY` from clients (openpi-client's `api_key=`).
     #[arg(long, env = "ROBUST_WAM_API_KEY", hide_env_values = true)]
     pub api_key: Option<String>,
-    /// Largest request accepted, in MiB (0: no limit).
-    #[arg(long, default_value_t = 1024)]
+    /// Largest request accepted, in MiB (0: no limit). A larger one is refused (close 1009)
+    /// without being read. 8 MiB holds three 1280×720 uint8 cameras.
+    #[arg(long, default_value_t = 8)]
     pub max_message_mib: usize,
+    /// Most connections at once (handshaking or connected); one more gets HTTP 503.
+    #[arg(long, default_value_t = DEFAULT_MAX_CONNECTIONS)]
+    pub max_connections: usize,
+    /// Seconds a client has to send its whole HTTP request head (a slow-drip head is cut).
+    #[arg(long, default_value_t = 5.0)]
+    pub handshake_timeout_s: f64,
 }
 
 /// The observation mapping from the flags (and the `--mapping` file), for these cameras.
@@ -99,9 +108,20 @@ pub fn run(args: ServeArgs) -> anyhow::Result<()> {
     let source = path
         .canonicalize()
         .with_context(|| format!("{flag} {}", path.display()))?;
+    if args.max_connections == 0 {
+        bail!("--max-connections 0: give at least 1 (default {DEFAULT_MAX_CONNECTIONS})");
+    }
+    if !(args.handshake_timeout_s.is_finite() && args.handshake_timeout_s > 0.0) {
+        bail!(
+            "--handshake-timeout-s {}: give a positive number of seconds (default 5)",
+            args.handshake_timeout_s
+        );
+    }
     let config = ServeConfig {
         max_message_bytes: (args.max_message_mib > 0)
             .then_some(args.max_message_mib.saturating_mul(1 << 20)),
+        max_connections: args.max_connections,
+        handshake_timeout: Duration::from_secs_f64(args.handshake_timeout_s.min(3600.0)),
         api_key: args.api_key.clone(),
         ..ServeConfig::default()
     };
@@ -109,6 +129,19 @@ pub fn run(args: ServeArgs) -> anyhow::Result<()> {
     let server = Server::bind((args.host.as_str(), args.port), config)
         .with_context(|| format!("--host {} --port {}", args.host, args.port))?;
     let addr = server.local_addr();
+    if !addr.ip().is_loopback() && args.api_key.is_none() {
+        eprintln!(
+            "[serve] WARNING: listening on {addr} with no API key: anyone who can reach this \
+             port can use the policy and hold its connections. Set --api-key (or \
+             ROBUST_WAM_API_KEY) or bind --host 127.0.0.1 (docs/serve.md, \"Threat model\")"
+        );
+    }
+    if args.max_message_mib == 0 {
+        eprintln!(
+            "[serve] WARNING: --max-message-mib 0: no message size limit; one client can make \
+             the server hold a message as large as it sends"
+        );
+    }
     let label = if from_config {
         format!("{} (base model)", source.display())
     } else {

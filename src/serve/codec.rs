@@ -28,6 +28,10 @@ pub enum CodecError {
         /// The msgpack kind of the key.
         kind: &'static str,
     },
+    /// The frame is valid MessagePack but would decode into more than the decoder's budget
+    /// ([`DecodeLimits`]): too many values, or nesting too deep.
+    #[error("the frame is refused before decoding: {0}")]
+    Budget(String),
     /// An `__ndarray__` / `__npgeneric__` marker map is malformed.
     #[error("array `{path}`: {reason}")]
     BadArray {
@@ -340,10 +344,248 @@ fn kind(v: &Value) -> &'static str {
     }
 }
 
-/// Decode one binary frame into an observation map.
+/// The decoder's budget for one frame. A frame of `n` bytes holds at most `n` msgpack values
+/// (each takes at least one byte), but each decoded value costs ~100 bytes of memory (an
+/// [`rmpv::Value`], then an [`Item`]), so without a budget a frame of nils decodes to ~100× its
+/// size. Real observations hold a few dozen values (an ndarray is 9: its map, 4 keys, 4 values),
+/// and their bytes sit in a few bin payloads, which are copied once.
+///
+/// What a frame materialises is therefore at most its own size (payloads) plus
+/// `max_values × ~150 B` (nodes): under 10 MiB above the frame with the defaults.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct DecodeLimits {
+    /// Most msgpack values (maps, lists, keys, scalars, strings, bins: every node) in a frame.
+    pub max_values: usize,
+    /// Deepest nesting of maps and lists (the top-level map is depth 1).
+    pub max_depth: usize,
+}
+
+impl Default for DecodeLimits {
+    fn default() -> Self {
+        DecodeLimits {
+            max_values: 1 << 16,
+            max_depth: 32,
+        }
+    }
+}
+
+/// What [`check_structure`] found in a frame that is within its budget.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct FrameStats {
+    /// msgpack values (nodes) in the frame.
+    pub values: usize,
+    /// Deepest nesting of maps and lists.
+    pub depth: usize,
+    /// Bytes of str, bin and ext payloads (what decoding copies).
+    pub payload_bytes: usize,
+}
+
+/// The msgpack kind a marker byte starts, for error messages.
+fn marker_kind(b: u8) -> &'static str {
+    match b {
+        0x00..=0x7f | 0xcc..=0xd3 | 0xe0..=0xff => "int",
+        0x80..=0x8f | 0xde | 0xdf => "map",
+        0x90..=0x9f | 0xdc | 0xdd => "list",
+        0xa0..=0xbf | 0xd9..=0xdb => "str",
+        0xc0 => "nil",
+        0xc2 | 0xc3 => "bool",
+        0xc4..=0xc6 => "bin",
+        0xc7..=0xc9 | 0xd4..=0xd8 => "ext",
+        0xca | 0xcb => "float",
+        0xc1 => "reserved byte 0xc1",
+    }
+}
+
+/// Walk the msgpack structure of `frame` without building anything, and refuse it if it is
+/// not exactly one well-formed value or is over `limits`. Iterative (no recursion), O(1) memory
+/// per nesting level, stops at the first value past the budget: a 64 MiB frame of nils is
+/// refused after reading `max_values` bytes. Every length field is checked against the bytes
+/// left, so a decoder run afterwards never pre-allocates more than the frame can hold.
+pub fn check_structure(frame: &[u8], limits: &DecodeLimits) -> Result<FrameStats, CodecError> {
+    let truncated = |pos: usize, what: &str, need: u64| {
+        CodecError::Msgpack(format!(
+            "truncated at byte {pos}: {what} needs {need} more bytes, the frame has {} left; \
+             send the whole packb() output as one binary frame",
+            frame.len().saturating_sub(pos)
+        ))
+    };
+    let mut stats = FrameStats {
+        values: 0,
+        depth: 0,
+        payload_bytes: 0,
+    };
+    // Children still to read in each open map/list, innermost last.
+    let mut open: Vec<u64> = Vec::new();
+    let mut pos = 0usize;
+    loop {
+        let Some(&b) = frame.get(pos) else {
+            return Err(if frame.is_empty() {
+                CodecError::Msgpack("the frame is empty; send one msgpack map".into())
+            } else {
+                truncated(pos, "the next value", 1)
+            });
+        };
+        stats.values += 1;
+        if stats.values > limits.max_values {
+            return Err(CodecError::Budget(format!(
+                "it holds more than {} msgpack values (an observation holds a few dozen); \
+                 send arrays as numpy arrays (msgpack_numpy), not as nested lists",
+                limits.max_values
+            )));
+        }
+        pos += 1;
+        // (payload bytes to skip, child values to read); a length field moves `pos` past it.
+        let uint = |pos: usize, n: usize| -> Result<u64, CodecError> {
+            let field = frame
+                .get(pos..pos + n)
+                .ok_or_else(|| truncated(pos, "a length field", n as u64))?;
+            Ok(field.iter().fold(0u64, |acc, &x| (acc << 8) | u64::from(x)))
+        };
+        let (skip, children): (u64, u64) = match b {
+            0x00..=0x7f | 0xe0..=0xff | 0xc0 | 0xc2 | 0xc3 => (0, 0),
+            0x80..=0x8f => (0, 2 * u64::from(b & 0x0f)),
+            0x90..=0x9f => (0, u64::from(b & 0x0f)),
+            0xa0..=0xbf => (u64::from(b & 0x1f), 0),
+            0xc1 => {
+                return Err(CodecError::Msgpack(format!(
+                    "byte {} is 0xc1, which msgpack never uses",
+                    pos - 1
+                )))
+            }
+            0xc4 | 0xd9 => {
+                let n = uint(pos, 1)?;
+                pos += 1;
+                (n, 0)
+            }
+            0xc5 | 0xda => {
+                let n = uint(pos, 2)?;
+                pos += 2;
+                (n, 0)
+            }
+            0xc6 | 0xdb => {
+                let n = uint(pos, 4)?;
+                pos += 4;
+                (n, 0)
+            }
+            // ext 8/16/32: length, then a type byte, then the data.
+            0xc7 => {
+                let n = uint(pos, 1)?;
+                pos += 1;
+                (n + 1, 0)
+            }
+            0xc8 => {
+                let n = uint(pos, 2)?;
+                pos += 2;
+                (n + 1, 0)
+            }
+            0xc9 => {
+                let n = uint(pos, 4)?;
+                pos += 4;
+                (n + 1, 0)
+            }
+            0xca => (4, 0),
+            0xcb => (8, 0),
+            0xcc | 0xd0 => (1, 0),
+            0xcd | 0xd1 => (2, 0),
+            0xce | 0xd2 => (4, 0),
+            0xcf | 0xd3 => (8, 0),
+            0xd4 => (2, 0),
+            0xd5 => (3, 0),
+            0xd6 => (5, 0),
+            0xd7 => (9, 0),
+            0xd8 => (17, 0),
+            0xdc => {
+                let n = uint(pos, 2)?;
+                pos += 2;
+                (0, n)
+            }
+            0xdd => {
+                let n = uint(pos, 4)?;
+                pos += 4;
+                (0, n)
+            }
+            0xde => {
+                let n = uint(pos, 2)?;
+                pos += 2;
+                (0, 2 * n)
+            }
+            0xdf => {
+                let n = uint(pos, 4)?;
+                pos += 4;
+                (0, 2 * n)
+            }
+        };
+        let left = (frame.len() - pos) as u64;
+        if skip > left {
+            return Err(truncated(pos, marker_kind(b), skip));
+        }
+        if matches!(b, 0xa0..=0xbf | 0xc4..=0xc9 | 0xd4..=0xdb) {
+            stats.payload_bytes += skip as usize;
+        }
+        pos += skip as usize;
+        if children > 0 {
+            // Each child takes at least one byte.
+            if children > left {
+                return Err(truncated(
+                    pos,
+                    &format!("a {} of {children} values", marker_kind(b)),
+                    children,
+                ));
+            }
+            if open.len() >= limits.max_depth {
+                return Err(CodecError::Budget(format!(
+                    "its maps/lists nest deeper than {} levels (an observation nests 2 or 3)",
+                    limits.max_depth
+                )));
+            }
+            open.push(children);
+            stats.depth = stats.depth.max(open.len());
+            continue;
+        }
+        // A value is complete: close every container it completes.
+        loop {
+            match open.last_mut() {
+                None => {
+                    if pos != frame.len() {
+                        return Err(CodecError::Msgpack(format!(
+                            "{} trailing bytes after the first value; send exactly one value \
+                             per frame",
+                            frame.len() - pos
+                        )));
+                    }
+                    return Ok(stats);
+                }
+                Some(c) => {
+                    *c -= 1;
+                    if *c > 0 {
+                        break;
+                    }
+                    open.pop();
+                }
+            }
+        }
+    }
+}
+
+/// Decode one binary frame into an observation map, within the default [`DecodeLimits`].
 pub fn decode_observation(frame: &[u8]) -> Result<Observation, CodecError> {
+    decode_observation_with(frame, &DecodeLimits::default())
+}
+
+/// Decode one binary frame into an observation map: the structure is checked against `limits`
+/// first ([`check_structure`]), so nothing is built for a frame over its budget.
+pub fn decode_observation_with(
+    frame: &[u8],
+    limits: &DecodeLimits,
+) -> Result<Observation, CodecError> {
+    if let Some(&b) = frame.first() {
+        if !matches!(b, 0x80..=0x8f | 0xde | 0xdf) {
+            return Err(CodecError::NotAMap(marker_kind(b)));
+        }
+    }
+    check_structure(frame, limits)?;
     let mut rd = frame;
-    let value = rmpv::decode::read_value_with_max_depth(&mut rd, 64)
+    let value = rmpv::decode::read_value_with_max_depth(&mut rd, limits.max_depth + 1)
         .map_err(|e| CodecError::Msgpack(e.to_string()))?;
     if !rd.is_empty() {
         return Err(CodecError::Msgpack(format!(
@@ -641,6 +883,105 @@ mod tests {
         assert!(matches!(
             decode_observation(&[0x81]),
             Err(CodecError::Msgpack(_))
+        ));
+    }
+
+    /// `{"x": [nil × n]}` with an array32 header: the probe's nil bomb.
+    fn nil_bomb(n: usize) -> Vec<u8> {
+        let mut b = vec![0x81, 0xa1, b'x', 0xdd];
+        b.extend_from_slice(&(n as u32).to_be_bytes());
+        b.resize(b.len() + n, 0xc0);
+        b
+    }
+
+    #[test]
+    fn the_value_budget_is_exact_and_a_nil_bomb_is_refused_before_decoding() {
+        let limits = DecodeLimits {
+            max_values: 100,
+            max_depth: 8,
+        };
+        // map + key + list + 97 nils = 100 values: accepted; one more nil is not.
+        let stats = check_structure(&nil_bomb(97), &limits).unwrap();
+        assert_eq!(
+            (stats.values, stats.depth, stats.payload_bytes),
+            (100, 2, 1)
+        );
+        assert_eq!(
+            decode_observation_with(&nil_bomb(97), &limits).unwrap()["x"],
+            Item::List(vec![Item::Plain(Value::Nil); 97])
+        );
+        let err = decode_observation_with(&nil_bomb(98), &limits).unwrap_err();
+        assert!(
+            matches!(&err, CodecError::Budget(m) if m.contains("more than 100 msgpack values")),
+            "{err}"
+        );
+        // 16 MiB of nils with the default budget: refused after 65 536 of them.
+        let t = std::time::Instant::now();
+        let err = decode_observation(&nil_bomb(16 << 20)).unwrap_err();
+        assert!(matches!(err, CodecError::Budget(_)), "{err}");
+        assert!(
+            t.elapsed() < std::time::Duration::from_secs(2),
+            "{:?}",
+            t.elapsed()
+        );
+    }
+
+    #[test]
+    fn nesting_is_bounded_without_recursion() {
+        let limits = DecodeLimits {
+            max_values: 1 << 20,
+            max_depth: 32,
+        };
+        // {"a": [[[...[nil]...]]]}: the map is depth 1, then `lists` lists.
+        let nested = |lists: usize| {
+            let mut b = vec![0x81, 0xa1, b'a'];
+            b.resize(3 + lists, 0x91);
+            b.push(0xc0);
+            b
+        };
+        assert_eq!(check_structure(&nested(31), &limits).unwrap().depth, 32);
+        decode_observation_with(&nested(31), &limits).unwrap();
+        let err = decode_observation_with(&nested(32), &limits).unwrap_err();
+        assert!(
+            matches!(&err, CodecError::Budget(m) if m.contains("deeper than 32")),
+            "{err}"
+        );
+        // 1 M levels: refused at level 33, no stack overflow.
+        assert!(matches!(
+            decode_observation_with(&nested(1 << 20), &limits),
+            Err(CodecError::Budget(_))
+        ));
+    }
+
+    #[test]
+    fn declared_lengths_beyond_the_frame_are_refused() {
+        // A map declaring 2^32 − 1 entries, a bin declaring 4 GiB, a str32, an ext32.
+        let cases: Vec<Vec<u8>> = vec![
+            vec![0xdf, 0xff, 0xff, 0xff, 0xff, 0xa1, b'a', 0xc0],
+            vec![0x81, 0xa1, b'a', 0xc6, 0xff, 0xff, 0xff, 0xff, 0],
+            vec![0x81, 0xa1, b'a', 0xdb, 0x00, 0x01, 0x00, 0x00, b'x'],
+            vec![0x81, 0xa1, b'a', 0xc9, 0x00, 0x00, 0x10, 0x00, 1, 2],
+            vec![0x81, 0xa1, b'a', 0xcb, 0, 0, 0],
+            vec![0x81, 0xa1, b'a', 0xdd, 0, 0],
+            vec![0x81, 0xa1],
+            vec![],
+        ];
+        for frame in cases {
+            match decode_observation(&frame) {
+                Err(CodecError::Msgpack(m)) => assert!(
+                    m.contains("truncated") || m.contains("empty"),
+                    "{frame:x?}: {m}"
+                ),
+                other => panic!("{frame:x?}: {other:?}"),
+            }
+        }
+        assert!(matches!(
+            decode_observation(&[0x81, 0xa1, b'a', 0xc1]),
+            Err(CodecError::Msgpack(m)) if m.contains("0xc1")
+        ));
+        assert!(matches!(
+            decode_observation(&[0x81, 0xa1, b'a', 0xc0, 0xc0]),
+            Err(CodecError::Msgpack(m)) if m.contains("1 trailing bytes")
         ));
     }
 

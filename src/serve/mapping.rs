@@ -152,6 +152,15 @@ impl ObsMapping {
         for key in &self.state {
             let item = lookup(obs, key).ok_or_else(|| missing(obs, key, "state"))?;
             match item {
+                // Not converted when it alone is longer than the state (it may be megabytes).
+                Item::Array(a) if a.shape().len() <= 1 && a.len() > state_dim => {
+                    return Err(bad(
+                        key,
+                        "state",
+                        format!("at most {state_dim} values (the checkpoint's state dim)"),
+                        format!("{} values", a.len()),
+                    ))
+                }
                 Item::Array(a) if a.shape().len() <= 1 => state.extend(a.to_f32_vec()),
                 Item::Plain(v) if v.as_f64().is_some() => state.push(v.as_f64().unwrap() as f32),
                 other => {

@@ -6,6 +6,13 @@
 //! polling its socket, so WebSocket Pings are answered while inference runs (the client closes
 //! with 1011 after 20 s without a Pong), and a client that goes away mid-request is noticed: its
 //! answer is dropped, and a request still queued is skipped.
+//!
+//! Limits against hostile or broken clients (docs/serve.md, "Threat model"): at most
+//! [`ServeConfig::max_connections`] connection threads (more get HTTP 503 from one refuser
+//! thread), a total deadline for the HTTP request head, a message size limit (close 1009), a
+//! decode budget per message ([`codec::DecodeLimits`]), HTTP 400 for malformed upgrades, close
+//! codes with reasons for every WebSocket-level refusal, and back-off when `accept` fails for
+//! lack of file descriptors.
 
 use std::collections::BTreeMap;
 use std::io::{self, Read, Write};
@@ -22,7 +29,7 @@ use tungstenite::protocol::frame::coding::CloseCode;
 use tungstenite::protocol::{CloseFrame, WebSocketConfig};
 use tungstenite::{Message, WebSocket};
 
-use super::codec::{self, NdArray, Observation};
+use super::codec::{self, CodecError, DecodeLimits, NdArray, Observation};
 use super::{Response, ServePolicy};
 
 /// Errors of the server itself (a failed request is answered on its connection, not here).
@@ -44,15 +51,28 @@ pub enum ServeError {
     Load(String),
 }
 
+/// The default [`ServeConfig::max_message_bytes`]: 8 MiB. A LIBERO observation (two 224² uint8
+/// images and 8 float64) is 0.3 MB; three 640×480 uint8 cameras are 2.8 MB; three 1280×720
+/// cameras are 8.3 MB (7.9 MiB).
+pub const DEFAULT_MAX_MESSAGE_BYTES: usize = 8 << 20;
+
+/// The default [`ServeConfig::max_connections`].
+pub const DEFAULT_MAX_CONNECTIONS: usize = 64;
+
 /// Settings of [`Server`]; `Default` gives what `robust-wam serve` uses.
 #[derive(Debug, Clone)]
 pub struct ServeConfig {
-    /// Largest WebSocket message (and frame) accepted, in bytes; `None` for no limit. openpi's
-    /// client sets no limit; multi-camera full-resolution observations are several MB.
+    /// Largest WebSocket message (and frame) accepted, in bytes; `None` for no limit. A larger
+    /// one is refused with a text frame and close 1009 (message too big), without reading it.
     pub max_message_bytes: Option<usize>,
+    /// The decode budget of each message (values, nesting depth).
+    pub decode_limits: DecodeLimits,
+    /// Most connections at once (handshaking or in a session); one more gets HTTP 503.
+    pub max_connections: usize,
     /// If set, a client must send `Authorization: Api-Key <key>`; if `None`, any client connects.
     pub api_key: Option<String>,
-    /// How long a client may take to send its HTTP request head.
+    /// Total time a client may take to send its whole HTTP request head (not per read: a head
+    /// dripped in byte by byte is cut at this deadline).
     pub handshake_timeout: Duration,
     /// How often an idle connection checks for shutdown, and a waiting one polls its socket.
     pub poll_interval: Duration,
@@ -63,9 +83,11 @@ pub struct ServeConfig {
 impl Default for ServeConfig {
     fn default() -> Self {
         ServeConfig {
-            max_message_bytes: Some(1 << 30),
+            max_message_bytes: Some(DEFAULT_MAX_MESSAGE_BYTES),
+            decode_limits: DecodeLimits::default(),
+            max_connections: DEFAULT_MAX_CONNECTIONS,
             api_key: None,
-            handshake_timeout: Duration::from_secs(10),
+            handshake_timeout: Duration::from_secs(5),
             poll_interval: Duration::from_millis(100),
             log: true,
         }
@@ -163,6 +185,7 @@ impl Server {
             config: self.config.clone(),
             next_conn: AtomicU64::new(1),
             active: AtomicUsize::new(0),
+            open: AtomicUsize::new(0),
         });
         let handle = self.shutdown_handle();
         let worker = {
@@ -174,35 +197,80 @@ impl Server {
         };
         shared.log(format_args!("listening on ws://{}", self.addr));
 
+        let (refuse_tx, refuse_rx) = mpsc::sync_channel::<TcpStream>(REFUSER_QUEUE);
+        let refuser = {
+            let shared = shared.clone();
+            thread::Builder::new()
+                .name("serve-refuser".into())
+                .spawn(move || refuser(refuse_rx, &shared))
+                .expect("spawning the refuser thread")
+        };
         let mut conns: Vec<JoinHandle<()>> = Vec::new();
         let mut accept_err = None;
-        for stream in self.listener.incoming() {
+        let mut backoff = Backoff::default();
+        let mut refused_in_burst = 0u64;
+        let cap = self.config.max_connections.max(1);
+        loop {
             if self.shutdown.load(Ordering::SeqCst) {
                 break;
             }
-            match stream {
-                Ok(stream) => {
-                    let shared = shared.clone();
-                    let id = shared.next_conn.fetch_add(1, Ordering::SeqCst);
-                    conns.retain(|h| !h.is_finished());
-                    conns.push(
-                        thread::Builder::new()
-                            .name(format!("serve-conn-{id}"))
-                            .spawn(move || connection(stream, id, &shared))
-                            .expect("spawning a connection thread"),
-                    );
+            let stream = match self.listener.accept() {
+                Ok((stream, _)) => stream,
+                Err(e) if is_fd_exhaustion(&e) => {
+                    backoff.failed(&e, &shared);
+                    continue;
                 }
                 Err(e) if is_transient_accept(&e) => continue,
                 Err(e) => {
                     accept_err = Some(e);
                     break;
                 }
+            };
+            backoff.recovered(&shared);
+            if self.shutdown.load(Ordering::SeqCst) {
+                break;
+            }
+            let open = shared.open.load(Ordering::SeqCst);
+            if open >= cap {
+                if refused_in_burst == 0 {
+                    shared.log(format_args!(
+                        "connection limit reached ({open} open, --max-connections {cap}): \
+                         refusing new connections with HTTP 503 (logged once until one is \
+                         accepted again)"
+                    ));
+                }
+                refused_in_burst += 1;
+                // A full refuser queue: close at once, without an answer.
+                let _ = refuse_tx.try_send(stream);
+                continue;
+            }
+            if refused_in_burst > 0 {
+                shared.log(format_args!(
+                    "accepting again; {refused_in_burst} connections were refused at the limit"
+                ));
+                refused_in_burst = 0;
+            }
+            let id = shared.next_conn.fetch_add(1, Ordering::SeqCst);
+            conns.retain(|h| !h.is_finished());
+            let guard = OpenGuard::new(shared.clone());
+            let spawned = thread::Builder::new()
+                .name(format!("serve-conn-{id}"))
+                .spawn(move || connection(stream, id, &guard.0));
+            match spawned {
+                Ok(h) => conns.push(h),
+                Err(e) => {
+                    // Out of threads or memory: the closure (stream, guard) is dropped.
+                    shared.log(format_args!("conn {id}: cannot start its thread: {e}"));
+                    thread::sleep(Duration::from_millis(50));
+                }
             }
         }
         self.shutdown.store(true, Ordering::SeqCst);
+        drop(refuse_tx);
         for h in conns {
             let _ = h.join();
         }
+        let _ = refuser.join();
         // No more requests: let the worker finish.
         shared.jobs.lock().unwrap().take();
         let failed = match &*shared.state.lock().unwrap() {
@@ -227,7 +295,116 @@ fn is_transient_accept(e: &io::Error) -> bool {
             | io::ErrorKind::ConnectionReset
             | io::ErrorKind::Interrupted
             | io::ErrorKind::WouldBlock
-    ) || e.raw_os_error() == Some(24) // EMFILE: too many open files; keep serving the rest
+    )
+}
+
+/// `accept` failed for lack of a resource that frees up when connections close: EMFILE
+/// (process fd limit), ENFILE (system fd limit), ENOBUFS, ENOMEM. The pending connection stays
+/// in the backlog, so retrying at once spins; [`Backoff`] sleeps instead.
+fn is_fd_exhaustion(e: &io::Error) -> bool {
+    matches!(e.raw_os_error(), Some(24 | 23 | 105 | 12))
+}
+
+/// Exponential back-off of the accept loop while `accept` fails for lack of fds: 5 ms doubling
+/// to 500 ms, one log line per burst.
+#[derive(Default)]
+struct Backoff {
+    errors: u64,
+    since: Option<Instant>,
+    delay: Duration,
+}
+
+const BACKOFF_MIN: Duration = Duration::from_millis(5);
+const BACKOFF_MAX: Duration = Duration::from_millis(500);
+
+impl Backoff {
+    fn failed(&mut self, e: &io::Error, shared: &Shared) {
+        if self.errors == 0 {
+            self.since = Some(Instant::now());
+            self.delay = BACKOFF_MIN;
+            shared.log(format_args!(
+                "accepting a connection failed: {e} ({} connections open); retrying with \
+                 back-off up to {} ms (logged once until accepting works again); raise the \
+                 limit (ulimit -n) or lower --max-connections",
+                shared.open.load(Ordering::SeqCst),
+                BACKOFF_MAX.as_millis()
+            ));
+        }
+        self.errors += 1;
+        thread::sleep(self.delay);
+        self.delay = (self.delay * 2).min(BACKOFF_MAX);
+    }
+
+    fn recovered(&mut self, shared: &Shared) {
+        if self.errors > 0 {
+            let secs = self.since.map_or(0.0, |t| t.elapsed().as_secs_f64());
+            shared.log(format_args!(
+                "accepting again after {} failed accepts over {secs:.1} s",
+                self.errors
+            ));
+            *self = Backoff::default();
+        }
+    }
+}
+
+/// Counts a connection thread in [`Shared::open`] for as long as it lives.
+struct OpenGuard(Arc<Shared>);
+
+impl OpenGuard {
+    fn new(shared: Arc<Shared>) -> Self {
+        shared.open.fetch_add(1, Ordering::SeqCst);
+        OpenGuard(shared)
+    }
+}
+
+impl Drop for OpenGuard {
+    fn drop(&mut self) {
+        self.0.open.fetch_sub(1, Ordering::SeqCst);
+    }
+}
+
+/// Refused connections waiting for their 503; more are closed without an answer.
+const REFUSER_QUEUE: usize = 16;
+
+/// How long the refuser gives one refused client to send its request head, and to read the 503.
+const REFUSER_DEADLINE: Duration = Duration::from_secs(1);
+
+/// Answers connections over the limit with HTTP 503, one at a time, on one thread: it reads
+/// the request head first (within [`REFUSER_DEADLINE`]) so that closing does not reset the
+/// connection before the client has read the answer.
+fn refuser(rx: mpsc::Receiver<TcpStream>, shared: &Shared) {
+    for mut stream in rx {
+        let _ = stream.set_write_timeout(Some(REFUSER_DEADLINE));
+        let _ = read_head(&mut stream, Instant::now() + REFUSER_DEADLINE);
+        let body = format!(
+            "the server is at its connection limit ({} connections, --max-connections); \
+             retry later\n",
+            shared.config.max_connections
+        );
+        http_reply(
+            &mut stream,
+            "503 Service Unavailable",
+            &[("Retry-After", "5")],
+            &body,
+        );
+        drain(&mut stream, Instant::now() + REFUSER_DEADLINE);
+    }
+}
+
+/// Read and discard what the peer still sends, until it closes or `deadline` (so that our
+/// close does not turn into a reset that destroys the answer we just sent).
+fn drain(stream: &mut TcpStream, deadline: Instant) {
+    let mut buf = [0u8; 16 * 1024];
+    loop {
+        let left = deadline.saturating_duration_since(Instant::now());
+        if left.is_zero() || stream.set_read_timeout(Some(left)).is_err() {
+            return;
+        }
+        match stream.read(&mut buf) {
+            Ok(0) | Err(_) => return,
+            Ok(_) => {}
+        }
+    }
 }
 
 enum ModelState {
@@ -244,7 +421,10 @@ struct Shared {
     shutdown: Arc<AtomicBool>,
     config: ServeConfig,
     next_conn: AtomicU64,
+    /// Sessions (handshake done).
     active: AtomicUsize,
+    /// Connection threads (handshaking or in a session), held to `max_connections`.
+    open: AtomicUsize,
 }
 
 impl Shared {
@@ -380,13 +560,36 @@ type Ws = WebSocket<Replay>;
 
 const MAX_HEAD: usize = 16 * 1024;
 
-/// Read the HTTP request head (up to the blank line). `Ok(None)`: the peer closed without a
-/// request (a port probe).
-fn read_head(stream: &mut TcpStream) -> io::Result<Option<Vec<u8>>> {
+/// Read the HTTP request head (up to the blank line) by `deadline`, however the client spreads
+/// it over reads. `Ok(None)`: the peer closed without a request (a port probe).
+fn read_head(stream: &mut TcpStream, deadline: Instant) -> io::Result<Option<Vec<u8>>> {
     let mut buf = Vec::with_capacity(1024);
     let mut chunk = [0u8; 2048];
     loop {
-        let n = stream.read(&mut chunk)?;
+        let left = deadline.saturating_duration_since(Instant::now());
+        if left.is_zero() {
+            return Err(io::Error::new(
+                io::ErrorKind::TimedOut,
+                format!(
+                    "request head incomplete at the deadline ({} bytes)",
+                    buf.len()
+                ),
+            ));
+        }
+        stream.set_read_timeout(Some(left))?;
+        let n = match stream.read(&mut chunk) {
+            Ok(n) => n,
+            Err(e)
+                if matches!(
+                    e.kind(),
+                    io::ErrorKind::WouldBlock | io::ErrorKind::TimedOut
+                ) =>
+            {
+                continue; // the deadline check above ends it
+            }
+            Err(e) if e.kind() == io::ErrorKind::Interrupted => continue,
+            Err(e) => return Err(e),
+        };
         if n == 0 {
             return if buf.is_empty() {
                 Ok(None)
@@ -397,8 +600,10 @@ fn read_head(stream: &mut TcpStream) -> io::Result<Option<Vec<u8>>> {
                 ))
             };
         }
+        // Only the new bytes (and the 3 before them) can complete the blank line.
+        let from = buf.len().saturating_sub(3);
         buf.extend_from_slice(&chunk[..n]);
-        if buf.windows(4).any(|w| w == b"\r\n\r\n") {
+        if buf[from..].windows(4).any(|w| w == b"\r\n\r\n") {
             return Ok(Some(buf));
         }
         if buf.len() > MAX_HEAD {
@@ -410,33 +615,127 @@ fn read_head(stream: &mut TcpStream) -> io::Result<Option<Vec<u8>>> {
     }
 }
 
-/// The request path and whether the head asks for a WebSocket upgrade.
-fn inspect_head(head: &[u8]) -> (String, bool) {
-    let text = String::from_utf8_lossy(head);
-    let mut lines = text.split("\r\n");
-    let path = lines
-        .next()
-        .and_then(|l| l.split_whitespace().nth(1))
-        .unwrap_or("")
-        .to_string();
-    let upgrade = lines.any(|l| {
-        l.split_once(':').is_some_and(|(name, value)| {
-            name.trim().eq_ignore_ascii_case("upgrade")
-                && value.trim().eq_ignore_ascii_case("websocket")
-        })
-    });
-    (path, upgrade)
+/// The parts of a request head the server looks at.
+struct Head {
+    method: String,
+    path: String,
+    version: String,
+    /// (lower-case name, trimmed value)
+    headers: Vec<(String, String)>,
 }
 
-fn plain_http(stream: &mut TcpStream, status: &str, body: &str) {
-    let reply = format!(
-        "HTTP/1.1 {status}\r\nContent-Type: text/plain; charset=utf-8\r\nContent-Length: {}\r\n\
+impl Head {
+    fn parse(head: &[u8]) -> Head {
+        let text = String::from_utf8_lossy(head);
+        let mut lines = text.split("\r\n");
+        let mut first = lines.next().unwrap_or("").split_whitespace();
+        let method = first.next().unwrap_or("").to_string();
+        let path = first.next().unwrap_or("").to_string();
+        let version = first.next().unwrap_or("").to_string();
+        let headers = lines
+            .filter_map(|l| l.split_once(':'))
+            .map(|(n, v)| (n.trim().to_ascii_lowercase(), v.trim().to_string()))
+            .collect();
+        Head {
+            method,
+            path,
+            version,
+            headers,
+        }
+    }
+
+    fn header(&self, name: &str) -> Option<&str> {
+        self.headers
+            .iter()
+            .find(|(n, _)| n == name)
+            .map(|(_, v)| v.as_str())
+    }
+
+    /// Whether the head asks for a WebSocket upgrade (`Upgrade: websocket`).
+    fn is_upgrade(&self) -> bool {
+        self.header("upgrade")
+            .is_some_and(|v| v.eq_ignore_ascii_case("websocket"))
+    }
+
+    /// Why this upgrade request is malformed (RFC 6455 §4.2.1), or `None` if it is well formed.
+    fn upgrade_problem(&self) -> Option<String> {
+        if self.method != "GET" {
+            return Some(format!(
+                "a WebSocket upgrade must be a GET, got {:?}",
+                self.method
+            ));
+        }
+        if self.version != "HTTP/1.1" {
+            return Some(format!(
+                "a WebSocket upgrade must be HTTP/1.1, got {:?}",
+                self.version
+            ));
+        }
+        let connection_upgrade = self.header("connection").is_some_and(|v| {
+            v.split([' ', ','])
+                .any(|t| t.eq_ignore_ascii_case("upgrade"))
+        });
+        if !connection_upgrade {
+            return Some("the upgrade request has no `Connection: Upgrade` header".into());
+        }
+        match self.header("sec-websocket-version") {
+            Some("13") => {}
+            Some(v) => {
+                return Some(format!(
+                    "Sec-WebSocket-Version {v:?} is not supported; this server speaks 13 (RFC 6455)"
+                ))
+            }
+            None => {
+                return Some(
+                    "the upgrade request has no Sec-WebSocket-Version header (send 13)".into(),
+                )
+            }
+        }
+        match self.header("sec-websocket-key") {
+            None => Some("the upgrade request has no Sec-WebSocket-Key header".into()),
+            Some(k) if !is_websocket_key(k) => Some(format!(
+                "Sec-WebSocket-Key {k:?} is not 16 base64-encoded bytes (RFC 6455 §4.1)"
+            )),
+            Some(_) => None,
+        }
+    }
+}
+
+/// A Sec-WebSocket-Key: 16 bytes in canonical base64 (24 chars, `==`-padded).
+fn is_websocket_key(k: &str) -> bool {
+    const ALPHABET: &[u8] = b"ABCDEFGHIJKLMNOPQRSTUVWXYZabcdefghijklmnopqrstuvwxyz0123456789+/";
+    let b = k.as_bytes();
+    if b.len() != 24 || &b[22..] != b"==" {
+        return false;
+    }
+    let mut last = 0;
+    for &c in &b[..22] {
+        match ALPHABET.iter().position(|&a| a == c) {
+            Some(v) => last = v,
+            None => return false,
+        }
+    }
+    // The last char carries 2 data bits; canonical base64 leaves the other 4 zero.
+    last & 0x0f == 0
+}
+
+fn http_reply(stream: &mut TcpStream, status: &str, headers: &[(&str, &str)], body: &str) {
+    let mut reply = format!("HTTP/1.1 {status}\r\n");
+    for (n, v) in headers {
+        reply.push_str(&format!("{n}: {v}\r\n"));
+    }
+    reply.push_str(&format!(
+        "Content-Type: text/plain; charset=utf-8\r\nContent-Length: {}\r\n\
          Connection: close\r\n\r\n{body}",
         body.len()
-    );
+    ));
     let _ = stream.write_all(reply.as_bytes());
     let _ = stream.flush();
     let _ = stream.shutdown(Shutdown::Write);
+}
+
+fn plain_http(stream: &mut TcpStream, status: &str, body: &str) {
+    http_reply(stream, status, &[], body);
 }
 
 /// How a connection ended (for the log line).
@@ -447,27 +746,62 @@ enum End {
     Dropped(String),
     /// We refused a request with an error frame.
     Refused,
+    /// We closed the connection with this close code and reason (and maybe a text frame).
+    Closed(u16, String),
 }
+
+/// Longest close reason (a close frame's payload is at most 125 bytes, 2 are the code).
+const MAX_CLOSE_REASON: usize = 123;
+
+/// How long a write may block (a client that stops reading its socket is dropped).
+const WRITE_TIMEOUT: Duration = Duration::from_secs(30);
 
 fn connection(mut stream: TcpStream, id: u64, shared: &Shared) {
     let peer = stream
         .peer_addr()
         .map_or_else(|_| "?".into(), |a| a.to_string());
     let _ = stream.set_nodelay(true);
-    let _ = stream.set_read_timeout(Some(shared.config.handshake_timeout));
-    let head = match read_head(&mut stream) {
+    let _ = stream.set_write_timeout(Some(WRITE_TIMEOUT));
+    let deadline = Instant::now() + shared.config.handshake_timeout;
+    let head = match read_head(&mut stream, deadline) {
         Ok(Some(head)) => head,
         Ok(None) => return, // a port probe: nothing to log
         Err(e) => {
-            if e.kind() == io::ErrorKind::InvalidData {
-                plain_http(&mut stream, "431 Request Header Fields Too Large", "");
+            match e.kind() {
+                io::ErrorKind::InvalidData => {
+                    plain_http(&mut stream, "431 Request Header Fields Too Large", "")
+                }
+                io::ErrorKind::TimedOut => plain_http(
+                    &mut stream,
+                    "408 Request Timeout",
+                    &format!(
+                        "the request head did not arrive within {:.1} s\n",
+                        shared.config.handshake_timeout.as_secs_f64()
+                    ),
+                ),
+                _ => {}
             }
             shared.log(format_args!("conn {id} {peer}: no request ({e})"));
             return;
         }
     };
-    let (path, upgrade) = inspect_head(&head);
-    if !upgrade {
+    let parsed = Head::parse(&head);
+    let path = parsed.path.as_str();
+    if parsed.is_upgrade() {
+        if let Some(problem) = parsed.upgrade_problem() {
+            shared.log(format_args!(
+                "conn {id} {peer}: bad upgrade request: {problem}"
+            ));
+            http_reply(
+                &mut stream,
+                "400 Bad Request",
+                &[("Sec-WebSocket-Version", "13")],
+                &format!("{problem}\n"),
+            );
+            drain(&mut stream, Instant::now() + Duration::from_secs(1));
+            return;
+        }
+    } else {
         if path == "/healthz" || path.starts_with("/healthz?") {
             plain_http(&mut stream, "200 OK", "OK\n");
         } else {
@@ -480,6 +814,7 @@ fn connection(mut stream: TcpStream, id: u64, shared: &Shared) {
         }
         return;
     }
+    let _ = stream.set_read_timeout(None);
     let ws_config = WebSocketConfig::default()
         .max_message_size(shared.config.max_message_bytes)
         .max_frame_size(shared.config.max_message_bytes);
@@ -521,30 +856,127 @@ fn connection(mut stream: TcpStream, id: u64, shared: &Shared) {
         End::Normal(why) => shared.log(format_args!("conn {id}: {why} ({n} open)")),
         End::Dropped(e) => shared.log(format_args!("conn {id}: dropped: {e} ({n} open)")),
         End::Refused => shared.log(format_args!("conn {id}: closed after an error ({n} open)")),
+        End::Closed(code, why) => shared.log(format_args!(
+            "conn {id}: closed with {code}: {why} ({n} open)"
+        )),
     }
 }
 
 /// Poll the socket without blocking: answer Pings, notice a close or a drop. A data frame here
 /// (while the server owes an answer) is a protocol error.
 fn poll_socket(ws: &mut Ws) -> Result<(), End> {
+    let blocking = |ws: &mut Ws| {
+        let _ = ws.get_ref().inner.set_nonblocking(false);
+    };
     let _ = ws.get_ref().inner.set_nonblocking(true);
-    let result = loop {
+    loop {
         match ws.read() {
             Ok(Message::Ping(_) | Message::Pong(_) | Message::Frame(_)) => continue,
-            Ok(Message::Close(_)) => break Err(End::Normal("client closed")),
+            Ok(Message::Close(_)) => {
+                blocking(ws);
+                return Err(End::Normal("client closed"));
+            }
             Ok(Message::Binary(_) | Message::Text(_)) => {
-                break Err(End::Dropped(
-                    "client sent a second request before the answer to the first \
-                     (the protocol allows one request in flight)"
-                        .into(),
+                return Err(close_with(
+                    ws,
+                    CloseCode::Policy,
+                    Some(
+                        "got a second request before the answer to the first; openpi's protocol \
+                         allows one request in flight per connection (wait for each answer)",
+                    ),
+                    "second request while one is in flight",
                 ))
             }
-            Err(tungstenite::Error::Io(e)) if e.kind() == io::ErrorKind::WouldBlock => break Ok(()),
-            Err(e) => break Err(classify(e)),
+            Err(tungstenite::Error::Io(e)) if e.kind() == io::ErrorKind::WouldBlock => {
+                blocking(ws);
+                return Ok(());
+            }
+            Err(e) => {
+                blocking(ws);
+                return Err(read_error(ws, e));
+            }
         }
-    };
+    }
+}
+
+/// What to do after `ws.read()` failed: answer size and protocol violations with a close code
+/// and reason, report the rest.
+fn read_error(ws: &mut Ws, e: tungstenite::Error) -> End {
+    use tungstenite::error::{CapacityError, ProtocolError};
+    match e {
+        tungstenite::Error::Capacity(CapacityError::MessageTooLong { size, max_size }) => {
+            let text = format!(
+                "the message is {size} bytes, over this server's limit of {max_size} bytes \
+                 ({:.1} MiB); send smaller observations, or start the server with a larger \
+                 --max-message-mib",
+                max_size as f64 / f64::from(1u32 << 20)
+            );
+            close_with(
+                ws,
+                CloseCode::Size,
+                Some(&text),
+                &format!("message too big: {size} > {max_size} bytes (--max-message-mib)"),
+            )
+        }
+        tungstenite::Error::Capacity(other) => close_with(
+            ws,
+            CloseCode::Size,
+            None,
+            &format!("{other} (--max-message-mib)"),
+        ),
+        tungstenite::Error::Protocol(ProtocolError::ResetWithoutClosingHandshake) => {
+            End::Normal("client went away without a close frame")
+        }
+        tungstenite::Error::Protocol(p) => close_with(
+            ws,
+            CloseCode::Protocol,
+            None,
+            &format!("WebSocket protocol error: {p}"),
+        ),
+        tungstenite::Error::Utf8(e) => close_with(
+            ws,
+            CloseCode::Invalid,
+            None,
+            &format!("text frame is not UTF-8: {e}"),
+        ),
+        other => classify(other),
+    }
+}
+
+/// Cut `s` to at most `max` bytes on a char boundary.
+fn truncate_utf8(s: &str, max: usize) -> String {
+    if s.len() <= max {
+        return s.to_string();
+    }
+    let mut end = max;
+    while !s.is_char_boundary(end) {
+        end -= 1;
+    }
+    s[..end].to_string()
+}
+
+/// How long a connection closed by us keeps draining what the client still sends.
+const CLOSE_DRAIN: Duration = Duration::from_secs(2);
+
+/// Send an optional text frame (openpi's clients raise it as the error), then a close frame
+/// with `code` and `reason`; then read no more WebSocket frames (the stream may be mid-frame,
+/// e.g. after an oversize header) but drain the raw socket, so the client reads both frames
+/// instead of a reset.
+fn close_with(ws: &mut Ws, code: CloseCode, text: Option<&str>, reason: &str) -> End {
     let _ = ws.get_ref().inner.set_nonblocking(false);
-    result
+    if let Some(t) = text {
+        let _ = ws.send(Message::text(t));
+    }
+    let reason = truncate_utf8(reason, MAX_CLOSE_REASON);
+    let _ = ws.close(Some(CloseFrame {
+        code,
+        reason: reason.clone().into(),
+    }));
+    let _ = ws.flush();
+    let inner = &mut ws.get_mut().inner;
+    let _ = inner.shutdown(Shutdown::Write);
+    drain(inner, Instant::now() + CLOSE_DRAIN);
+    End::Closed(u16::from(code), reason)
 }
 
 fn classify(e: tungstenite::Error) -> End {
@@ -559,18 +991,14 @@ fn classify(e: tungstenite::Error) -> End {
     }
 }
 
-/// Send a text error frame, then close with 1011 as openpi does; drain until the close completes.
+/// Send a text error frame, then close with 1011 as openpi does (and drain, see [`close_with`]).
 fn refuse(ws: &mut Ws, msg: &str) -> End {
-    let _ = ws.send(Message::text(msg));
-    let _ = ws.close(Some(CloseFrame {
-        code: CloseCode::Error,
-        reason: "Internal server error. Reason included in previous frame.".into(),
-    }));
-    let _ = ws
-        .get_ref()
-        .inner
-        .set_read_timeout(Some(Duration::from_secs(2)));
-    while ws.read().is_ok() {}
+    close_with(
+        ws,
+        CloseCode::Error,
+        Some(msg),
+        "Internal server error. Reason included in previous frame.",
+    );
     End::Refused
 }
 
@@ -614,11 +1042,16 @@ fn session(ws: &mut Ws, id: u64, shared: &Shared) -> End {
         let frame = match ws.read() {
             Ok(Message::Binary(b)) => b,
             Ok(Message::Text(_)) => {
-                return refuse(
+                shared.log(format_args!("conn {id}: refused a text frame"));
+                return close_with(
                     ws,
-                    "got a text frame; send each observation as one binary frame holding a \
-                     msgpack map (openpi_client.msgpack_numpy.packb)",
-                )
+                    CloseCode::Policy,
+                    Some(
+                        "got a text frame; send each observation as one binary frame holding a \
+                         msgpack map (openpi_client.msgpack_numpy.packb)",
+                    ),
+                    "text frame: observations are binary msgpack frames",
+                );
             }
             Ok(Message::Close(_)) => {
                 // tungstenite queued the close reply; flush it.
@@ -637,12 +1070,21 @@ fn session(ws: &mut Ws, id: u64, shared: &Shared) -> End {
                 }
                 continue;
             }
-            Err(e) => return classify(e),
+            Err(e) => return read_error(ws, e),
         };
         let t0 = Instant::now();
         n_req += 1;
-        let obs = match codec::decode_observation(&frame) {
+        let obs = match codec::decode_observation_with(&frame, &shared.config.decode_limits) {
             Ok(obs) => obs,
+            Err(e @ CodecError::Budget(_)) => {
+                shared.log(format_args!("conn {id} req {n_req}: refused: {e}"));
+                return close_with(
+                    ws,
+                    CloseCode::Policy,
+                    Some(&format!("malformed observation: {e}")),
+                    "observation over the decode budget",
+                );
+            }
             Err(e) => {
                 shared.log(format_args!("conn {id} req {n_req}: refused: {e}"));
                 return refuse(ws, &format!("malformed observation: {e}"));
@@ -688,7 +1130,10 @@ fn session(ws: &mut Ws, id: u64, shared: &Shared) -> End {
         let t_enc = Instant::now();
         let bytes = match encode_response(&done, decode_ms, prev_total_ms) {
             Ok(b) => b,
-            Err(msg) => return refuse(ws, &msg),
+            Err(msg) => {
+                shared.log(format_args!("conn {id} req {n_req}: refused: {msg}"));
+                return refuse(ws, &msg);
+            }
         };
         if let Err(e) = ws.send(Message::binary(bytes)) {
             return classify(e);
@@ -708,15 +1153,7 @@ fn session(ws: &mut Ws, id: u64, shared: &Shared) -> End {
 }
 
 fn close_going_away(ws: &mut Ws) -> End {
-    let _ = ws.close(Some(CloseFrame {
-        code: CloseCode::Away,
-        reason: "server shutting down".into(),
-    }));
-    let _ = ws
-        .get_ref()
-        .inner
-        .set_read_timeout(Some(Duration::from_secs(2)));
-    while ws.read().is_ok() {}
+    close_with(ws, CloseCode::Away, None, "server shutting down");
     End::Normal("closed: server shutting down")
 }
 
@@ -729,6 +1166,27 @@ fn timing_map(entries: &BTreeMap<String, f64>) -> Value {
     )
 }
 
+/// Refuse an action chunk with NaN or ±inf values: a robot must never be sent one. Checked here,
+/// for every [`ServePolicy`], whatever the policy itself checks.
+fn check_finite(r: &Response) -> Result<(), String> {
+    let bad = r.actions.iter().filter(|v| !v.is_finite()).count();
+    if bad == 0 {
+        return Ok(());
+    }
+    let first = r.actions.iter().position(|v| !v.is_finite()).unwrap_or(0);
+    let a = r.action_dim.max(1);
+    Err(format!(
+        "the policy returned non-finite actions ({bad} of {} values are NaN or infinite, the \
+         first at row {}, dim {}: {}); the server does not send them. The checkpoint's weights \
+         or action statistics are probably non-finite: check the export (robust-wam export) or \
+         the training run that wrote it",
+        r.actions.len(),
+        first / a,
+        first % a,
+        r.actions[first]
+    ))
+}
+
 /// `{"actions": <f4 [H, A], "policy_timing": {...}, "server_timing": {...}}`.
 fn encode_response(
     done: &Done,
@@ -736,6 +1194,7 @@ fn encode_response(
     prev_total_ms: Option<f64>,
 ) -> Result<Vec<u8>, String> {
     let r = &done.response;
+    check_finite(r)?;
     let actions = NdArray::from_f32(vec![r.horizon, r.action_dim], &r.actions).map_err(|e| {
         format!("the policy returned a malformed action chunk: {e} (a server bug, please report)")
     })?;
