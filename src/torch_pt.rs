@@ -1869,7 +1869,7 @@ mod tests {
             let f = std::fs::File::open(&p).unwrap();
             let mut zip = zip::ZipArchive::new(f).unwrap();
             let name = (0..zip.len())
-                .map(|i| zip.by_index(i).unwrap().name().to_string())
+                .map(|i| zip.by_index(i).unwrap().name().unwrap().to_string())
                 .find(|n| n.ends_with("data.pkl"))
                 .unwrap();
             let pkl = read_record(&mut zip, &name, 1 << 26, "test").unwrap();

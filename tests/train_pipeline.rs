@@ -228,7 +228,14 @@ fn strided_targets_train_on_the_windows_that_have_them() {
         assert_eq!(got, want, "query {k}");
     }
     // and the method trains on them
-    let params = RobustParams::init(&cfg.robust, model.action_width(), 0, &Device::Cpu).unwrap();
+    let params = RobustParams::init(
+        &cfg.robust,
+        model.action_width(),
+        0,
+        &Device::Cpu,
+        candle_core::DType::F32,
+    )
+    .unwrap();
     let (run, _) = RunDir::open(&tmp.path().join("run"), RunMode::Fresh).unwrap();
     run.write_config(&cfg.to_yaml()).unwrap();
     let lc = LoopConfig {

@@ -232,7 +232,8 @@ fn a_non_finite_update_is_never_saved() {
     let fx = fixture();
     let model = fx.model().unwrap();
     let rc = robust_cfg(&fx);
-    let params = RobustParams::init(&rc, model.action_width(), 5, model.device()).unwrap();
+    let params =
+        RobustParams::init(&rc, model.action_width(), 5, model.device(), DType::F32).unwrap();
     let (dir, _) = RunDir::open(&tmp.path().join("div"), RunMode::Fresh).unwrap();
     let mut cfg = loop_cfg(Some(2));
     cfg.save_every = 1;
