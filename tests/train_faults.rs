@@ -251,7 +251,12 @@ fn damaged_last_checkpoints_are_named_and_never_hang() {
         damage(&run.join("checkpoints/000002"));
         let before = snapshot(&run);
         let t = std::time::Instant::now();
-        let o = finetune(&run, &[], &["--resume"]);
+        // the run is complete at step 2: ask for more steps so the resume has work to do
+        let o = finetune(
+            &run,
+            &["train.steps=4"],
+            &["--resume", "--allow-config-change", "train.steps"],
+        );
         let e = stderr(&o);
         assert_eq!(code(&o), 1, "{what}: {e}");
         for w in *want {
@@ -495,7 +500,17 @@ fn a_nan_action_in_the_dataset_is_refused_at_start() {
         &fixture.join("data/chunk-000/file-000.parquet"),
         &data,
         "action",
-        |v: &mut Vec<f32>| v[row * 4 + 1] = f32::NAN,
+        // called once per row group, in order: find the value's place in this one
+        {
+            let seen = std::cell::Cell::new(0usize);
+            move |v: &mut Vec<f32>| {
+                let (start, at) = (seen.get(), row * 4 + 1);
+                if (start..start + v.len()).contains(&at) {
+                    v[at - start] = f32::NAN;
+                }
+                seen.set(start + v.len());
+            }
+        },
     );
     let before = snapshot(&ds);
     let run = tmp.path().join("run");

@@ -585,7 +585,9 @@ pub fn decode_observation_with(
     }
     check_structure(frame, limits)?;
     let mut rd = frame;
-    let value = rmpv::decode::read_value_with_max_depth(&mut rd, limits.max_depth + 1)
+    // check_structure has bounded the depth; rmpv spends two of its levels per container (the
+    // value and its body) and one per str/bin, so its own limit is a backstop at 2·depth + 4
+    let value = rmpv::decode::read_value_with_max_depth(&mut rd, 2 * limits.max_depth + 4)
         .map_err(|e| CodecError::Msgpack(e.to_string()))?;
     if !rd.is_empty() {
         return Err(CodecError::Msgpack(format!(

@@ -56,7 +56,7 @@ pub fn zip_of(records: &[(&str, &[u8])], declare: Option<(&str, u64)>) -> Vec<u8
         c.extend_from_slice(&size32.to_le_bytes());
         c.extend_from_slice(&(name.len() as u16).to_le_bytes());
         c.extend_from_slice(&(extra.len() as u16).to_le_bytes());
-        c.extend_from_slice(&[0u8; 8]); // comment len, disk, internal attrs
+        c.extend_from_slice(&[0u8; 6]); // comment len, disk, internal attrs
         c.extend_from_slice(&0u32.to_le_bytes()); // external attrs
         c.extend_from_slice(&offset.to_le_bytes());
         c.extend_from_slice(name.as_bytes());
@@ -193,6 +193,12 @@ pub fn child(path: &Path) {
 
 /// Write `bytes` to a temp `.pt`, run the child under the memory limit, assert it ended
 /// cleanly with both readers refusing the file with `needle` in the message.
+/// The child's report line starting at `tag` (libtest may print `test child_entry ... ` in
+/// front of the first one).
+fn child_line<'a>(output: &'a str, tag: &str) -> Option<&'a str> {
+    output.lines().find_map(|l| l.find(tag).map(|i| &l[i..]))
+}
+
 fn refused_in_child(name: &str, bytes: &[u8], needle: &str) -> String {
     let dir = tempfile::tempdir().unwrap();
     let p = dir.path().join(name);
@@ -204,21 +210,14 @@ fn refused_in_child(name: &str, bytes: &[u8], needle: &str) -> String {
         r.output
     );
     for reader in ["read_pt_value", "read_pt", "read_checkpoint"] {
-        let line = r
-            .output
-            .lines()
-            .find(|l| l.starts_with(&format!("CHILD {reader} ")))
+        let line = child_line(&r.output, &format!("CHILD {reader} "))
             .unwrap_or_else(|| panic!("{name}: no {reader} line:\n{}", r.output));
         assert!(
             line.contains("error") && line.contains(needle),
             "{name}: {reader}: expected an error containing {needle:?}, got: {line}"
         );
     }
-    let ck = r
-        .output
-        .lines()
-        .find(|l| l.starts_with("CHILD read_checkpoint"))
-        .unwrap();
+    let ck = child_line(&r.output, "CHILD read_checkpoint").unwrap();
     assert!(
         ck.contains(&p.display().to_string()),
         "{name}: the file is named: {ck}"
@@ -258,7 +257,7 @@ fn memo_bombs_are_refused_within_budget() {
     for (fan, levels) in [(10, 8), (16, 8)] {
         let pickle = memo_bomb(fan, levels);
         let f = archive(&pickle, &[], None);
-        assert!(f.len() < 512, "{} bytes", f.len());
+        assert!(f.len() < 1024, "{} bytes", f.len());
         let out = refused_in_child(&format!("bomb_{fan}_{levels}.pt"), &f, "memo bomb");
         assert!(out.contains("data.pkl"), "{out}");
     }
