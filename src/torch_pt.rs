@@ -505,7 +505,7 @@ impl<'a> Unpickler<'a> {
 
     /// Add `items` to the list or dict on top of the stack (`pairs`: dict items).
     fn extend_last(&mut self, at: usize, items: Vec<Item>, pairs: bool) -> Res<()> {
-        if pairs && items.len() % 2 != 0 {
+        if pairs && !items.len().is_multiple_of(2) {
             return Err(self.err(at, "SETITEMS with an odd number of objects"));
         }
         let (cost, depth) = Item::parent(&items);
@@ -813,7 +813,7 @@ struct Pending {
 /// record: sizes computed with checked arithmetic, every storage within the file's length,
 /// every view inside its storage, and the tensors together at most
 /// [`limits::MAX_VIEW_AMPLIFICATION`] times the file. Returns each storage's byte size.
-fn plan_storages<'p>(pending: &'p [Pending], file_len: u64) -> Res<HashMap<&'p str, u64>> {
+fn plan_storages(pending: &[Pending], file_len: u64) -> Res<HashMap<&str, u64>> {
     let mut sizes: HashMap<&str, (PtDType, u64)> = HashMap::new();
     let mut total_out: u64 = 0;
     for p in pending {

@@ -87,6 +87,9 @@ fn bits(t: &Tensor) -> Vec<u32> {
         .collect()
 }
 
+/// A weight's name, dtype and raw bits (to compare runs bit for bit).
+type WeightBits = (String, DType, Vec<u32>);
+
 /// Train the bf16 model with queries in `root` (6 steps, grad_accum 2); returns the metrics and
 /// every trained tensor's bits with its dtype.
 fn run(
@@ -94,7 +97,7 @@ fn run(
     mode: RunMode,
     stop_after: Option<u64>,
     offload: Offload,
-) -> (Vec<StepMetrics>, Vec<(String, DType, Vec<u32>)>) {
+) -> (Vec<StepMetrics>, Vec<WeightBits>) {
     let fx = fixture();
     let model = model(&fx, DType::BF16);
     let rc = robust_cfg(&fx);

@@ -407,6 +407,9 @@ fn image_size_that_the_model_cannot_take_is_refused_before_anything() {
 }
 
 /// Copy the parquet file `src` to `dst` column by column (values and levels as read), with
+/// An in-place edit of one column's values.
+type Edit<'a, V> = dyn Fn(&mut Vec<V>) + 'a;
+
 /// `edit` applied to the f32 values of the column whose path starts with `column`.
 fn rewrite_parquet(src: &Path, dst: &Path, column: &str, edit: impl Fn(&mut Vec<f32>)) {
     use parquet::column::reader::get_typed_column_reader;
@@ -419,7 +422,7 @@ fn rewrite_parquet(src: &Path, dst: &Path, column: &str, edit: impl Fn(&mut Vec<
         rg: &dyn parquet::file::reader::RowGroupReader,
         i: usize,
         w: &mut SerializedRowGroupWriter<'_, std::fs::File>,
-        edit: Option<&dyn Fn(&mut Vec<T::T>)>,
+        edit: Option<&Edit<'_, T::T>>,
     ) {
         let d = rg.metadata().column(i).column_descr_ptr();
         let mut r = get_typed_column_reader::<T>(rg.get_column_reader(i).unwrap());

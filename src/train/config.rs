@@ -662,7 +662,7 @@ impl FinetuneConfig {
         let c = self.data.video_cameras.len().max(1);
         let up = |x: usize, k: usize| x.div_ceil(k).max(1) * k;
         let wk = m / gcd(m, c); // W·C % m == 0 ⇔ W % (m / gcd(m, C)) == 0
-        if h % m != 0 || (w * c) % m != 0 {
+        if !h.is_multiple_of(m) || !(w * c).is_multiple_of(m) {
             return Err(invalid(
                 "data.image_size",
                 format!(
