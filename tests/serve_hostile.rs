@@ -255,8 +255,9 @@ impl ChildServer {
                 "child exited: {}",
                 stderr.lock().unwrap()
             );
-            if let Some(a) = line.trim().strip_prefix("LISTEN ") {
-                break a.parse().unwrap();
+            // libtest may print `test hostile_child_server ... ` in front of it
+            if let Some(i) = line.find("LISTEN ") {
+                break line[i + "LISTEN ".len()..].trim().parse().unwrap();
             }
         };
         // Keep draining its stdout (libtest's lines) so it never blocks on a full pipe.
@@ -370,7 +371,6 @@ fn refusal_or_answer(ws: &mut Client) -> (String, CloseCode, String) {
 /// Probe: a 64 MiB frame of nils reached 6.8 GiB RSS (≈ 100× amplification). Now it is refused
 /// after 65 536 values, and the server's peak RSS grows by about the frame itself.
 #[test]
-#[ignore = "hangs in the merged suite (a 64 MiB frame through ChildServer never returns); debug before relying on the nil-bomb bound (issue 11)"]
 fn a_nil_bomb_is_refused_quickly_with_bounded_memory() {
     let srv = ChildServer::start(64, 64, 5000, None);
     let frame = nil_bomb((64 * MIB) as usize - 16);
@@ -393,7 +393,6 @@ fn a_nil_bomb_is_refused_quickly_with_bounded_memory() {
 /// The worst frames the default budget accepts (8 MiB limit): many cheap values, long payloads
 /// and long keys. Prints the peak-RSS growth per MiB of frame (docs/serve.md quotes it).
 #[test]
-#[ignore = "hangs in the merged suite (8 MiB frames through ChildServer); debug (issue 11)"]
 fn the_worst_accepted_frames_stay_within_a_few_times_their_size() {
     let srv = ChildServer::start(8, 64, 5000, None);
     let limit = (8 * MIB) as usize;
@@ -500,7 +499,6 @@ fn connections_over_the_cap_get_503_with_a_reason() {
 /// Probe: 300 drip-fed partial heads held 300 threads (the timeout was per read). Now each is
 /// cut at the total deadline with 408, and the threads are gone afterwards.
 #[test]
-#[ignore = "hangs in the merged suite; debug the drip harness or the deadline (issue 11)"]
 fn drip_fed_heads_are_cut_at_the_total_deadline() {
     let srv = ChildServer::start(8, 64, 1000, None);
     let threads_before = srv.status("Threads");
@@ -565,7 +563,6 @@ fn drip_fed_heads_are_cut_at_the_total_deadline() {
 /// Probe: at the fd limit the accept loop spun at 100 % of a core and `/healthz` timed out.
 /// Now it backs off (one log line per burst) and `/healthz` works once fds are free.
 #[test]
-#[ignore = "hangs in the merged suite under ulimit -n; debug (issue 11)"]
 fn the_accept_loop_backs_off_at_the_fd_limit_and_recovers() {
     let srv = ChildServer::start(8, 1000, 30_000, Some(40));
     // Idle TCP connections (no request: each holds a server fd for the 30 s head deadline).
@@ -761,7 +758,6 @@ fn length_fields(frame: &[u8]) -> Vec<(usize, usize)> {
 }
 
 #[test]
-#[ignore = "its oracle calls a frame broken that is valid msgpack (a mutation inside a bin payload); fix the oracle (issue 11)"]
 fn seeded_mutation_fuzz_of_the_codec_never_panics_and_agrees_with_rmpv() {
     let limits = DecodeLimits::default();
     let mut seeds = vec![
@@ -828,7 +824,10 @@ fn seeded_mutation_fuzz_of_the_codec_never_panics_and_agrees_with_rmpv() {
         for (at, width) in length_fields(seed) {
             let mut m = seed.clone();
             m[at..at + width].fill(0xff);
-            check(&m, true);
+            // a marker-looking byte inside a bin payload is not a length field: the edit
+            // then leaves valid msgpack, so only what rmpv refuses must fail
+            let broken = !rmpv_accepts(&m, 1024);
+            check(&m, broken);
             for _ in 0..8 {
                 let mut m = seed.clone();
                 for b in &mut m[at..at + width] {
