@@ -246,7 +246,11 @@ fn bad(key: &str, role: &str, expected: String, got: String) -> MappingError {
 const IMAGE_EXPECTED: &str =
     "an RGB image array [H, W, 3] (HWC) or [3, H, W] (CHW), uint8 or float in [0, 1]";
 
-/// Convert an HWC or CHW, uint8 or float-in-[0, 1] array into an RGB image.
+/// How far outside [0, 1] a float pixel may be (rounding of a resize or a normalisation).
+const FLOAT_SLACK: f32 = 1e-3;
+
+/// Convert an HWC or CHW, uint8 or float-in-[0, 1] array into an RGB image. Float images with
+/// NaN/inf or values outside [0, 1] (beyond [`FLOAT_SLACK`]) are refused, not clamped.
 fn to_rgb(item: &Item, key: &str, role: &str) -> Result<image::RgbImage, MappingError> {
     let err = |got: String| bad(key, role, IMAGE_EXPECTED.into(), got);
     let a: &NdArray = item.as_array().ok_or_else(|| err(item.describe()))?;
@@ -261,11 +265,32 @@ fn to_rgb(item: &Item, key: &str, role: &str) -> Result<image::RgbImage, Mapping
     }
     let bytes: Vec<u8> = match a.dtype() {
         DType::U8 => a.data().to_vec(),
-        DType::F16 | DType::F32 | DType::F64 => a
-            .to_f32_vec()
-            .into_iter()
-            .map(|v| (v * 255.0).round().clamp(0.0, 255.0) as u8)
-            .collect(),
+        DType::F16 | DType::F32 | DType::F64 => {
+            let vals = a.to_f32_vec();
+            // refused, not clamped: NaN/inf pixels, and 0–255 values sent as floats
+            if let Some(i) = vals.iter().position(|v| !v.is_finite()) {
+                return Err(err(format!(
+                    "{} holding {} at flat index {i}",
+                    item.describe(),
+                    vals[i]
+                )));
+            }
+            let (lo, hi) = vals
+                .iter()
+                .fold((f32::INFINITY, f32::NEG_INFINITY), |(l, h), &v| {
+                    (l.min(v), h.max(v))
+                });
+            if lo < -FLOAT_SLACK || hi > 1.0 + FLOAT_SLACK {
+                return Err(err(format!(
+                    "{} with values in [{lo}, {hi}] (0–255 pixels must be sent as uint8, or \
+                     divided by 255)",
+                    item.describe()
+                )));
+            }
+            vals.into_iter()
+                .map(|v| (v * 255.0).round().clamp(0.0, 255.0) as u8)
+                .collect()
+        }
         _ => return Err(err(item.describe())),
     };
     let hwc = if chw {
@@ -346,6 +371,34 @@ mod tests {
             )
             .unwrap();
         assert_eq!(got2.images, got.images);
+    }
+
+    #[test]
+    fn float_images_with_nan_or_0_255_values_are_refused_not_clamped() {
+        let m = ObsMapping::libero(&cams()).unwrap();
+        let mut px = vec![0.5f32; 12];
+        px[7] = f32::NAN;
+        let err = m
+            .extract(&obs_with(NdArray::from_f32(vec![2, 2, 3], &px).unwrap()), 2)
+            .unwrap_err()
+            .to_string();
+        assert!(
+            err.contains("`observation/image`") && err.contains("NaN at flat index 7"),
+            "{err}"
+        );
+        let px: Vec<f32> = (0..12).map(|i| (i * 20) as f32).collect();
+        let err = m
+            .extract(&obs_with(NdArray::from_f32(vec![2, 2, 3], &px).unwrap()), 2)
+            .unwrap_err()
+            .to_string();
+        assert!(
+            err.contains("values in [0, 220]") && err.contains("sent as uint8"),
+            "{err}"
+        );
+        // [0, 1] within the slack is accepted
+        let px = vec![1.0005f32; 12];
+        m.extract(&obs_with(NdArray::from_f32(vec![2, 2, 3], &px).unwrap()), 2)
+            .unwrap();
     }
 
     #[test]
