@@ -5,16 +5,13 @@
 //! baseline export is a plain WAM checkpoint, the given-input mode, `--config` on a base model,
 //! and the errors for bad observations.
 
-use std::collections::{BTreeMap, HashMap};
+use std::collections::BTreeMap;
 use std::path::Path;
 
 use candle_core::{DType, Device, Tensor};
 use common::{bin, export_last, extract_tiny_targets, finetune_tiny, ok};
-use robust_wam::policy::{Policy, PolicyInput, PolicyOptions, PolicySpec};
-use robust_wam::robust::RobustParams;
-use robust_wam::train::config::FinetuneConfig;
+use robust_wam::policy::PolicyInput;
 use robust_wam::wam::fastwam::FastWam;
-use robust_wam::wam::WorldActionModel;
 
 mod common;
 
@@ -60,38 +57,6 @@ fn actions(v: &serde_json::Value) -> Vec<f32> {
                 .map(|x| x.as_f64().unwrap() as f32)
         })
         .collect()
-}
-
-/// The training-time model of a checkpoint (WAM + queries placed by the run's config) as a
-/// policy, with the run's policy.json.
-fn training_time_policy(run: &Path) -> Policy {
-    let cfg = FinetuneConfig::load(&run.join("config.yaml"), &[]).unwrap();
-    let mcfg = robust_wam::policy::read_model_config(&run.join("model_config.yaml")).unwrap();
-    let ck = run.join("checkpoints/last/model.safetensors");
-    let all: BTreeMap<String, Tensor> = candle_core::safetensors::load(&ck, &Device::Cpu)
-        .unwrap()
-        .into_iter()
-        .collect();
-    let wam: HashMap<String, Tensor> = all
-        .iter()
-        .filter(|(k, _)| !k.starts_with("robust_wam."))
-        .map(|(k, v)| (k.clone(), v.clone()))
-        .collect();
-    let model = FastWam::from_tensors(&mcfg, wam, "ck", &Device::Cpu, DType::F32).unwrap();
-    let p =
-        RobustParams::from_tensors(&all, &cfg.robust, model.action_width(), DType::F32).unwrap();
-    let extra = p.extra_tokens(&cfg.robust, model.action_horizon()).unwrap();
-    let spec = PolicySpec::read(&run.join("policy.json")).unwrap();
-    Policy::assemble(
-        model,
-        mcfg,
-        Some(extra),
-        spec,
-        run,
-        &Device::Cpu,
-        &PolicyOptions::default(),
-    )
-    .unwrap()
 }
 
 #[test]
@@ -156,7 +121,7 @@ fn pipeline_extract_finetune_export_predict() {
         "/tests/fixtures/datasets/mw-v30-image"
     )))
     .unwrap();
-    let tp = training_time_policy(&run);
+    let tp = common::training_time_policy(&run, DType::F32);
     let mut images = BTreeMap::new();
     for cam in tp.cameras() {
         images.insert(cam.clone(), ds.frames(1, cam, &[5]).unwrap().remove(0));

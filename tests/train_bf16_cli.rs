@@ -10,11 +10,7 @@ use std::path::Path;
 
 use candle_core::{DType, Device, Tensor};
 use common::{bin, export_last, extract_tiny_targets, finetune_tiny, ok};
-use robust_wam::policy::{Policy, PolicyInput, PolicyOptions, PolicySpec};
-use robust_wam::robust::RobustParams;
-use robust_wam::train::config::FinetuneConfig;
-use robust_wam::wam::fastwam::FastWam;
-use robust_wam::wam::WorldActionModel;
+use robust_wam::policy::PolicyInput;
 
 mod common;
 
@@ -75,35 +71,6 @@ fn losses(run: &Path) -> Vec<(u64, u64)> {
             )
         })
         .collect()
-}
-
-/// The training-time model of a bf16 checkpoint (its bf16 WAM + queries) as a policy.
-fn training_time_policy(run: &Path) -> Policy {
-    let cfg = FinetuneConfig::load(&run.join("config.yaml"), &[]).unwrap();
-    let mcfg = robust_wam::policy::read_model_config(&run.join("model_config.yaml")).unwrap();
-    let all: BTreeMap<String, Tensor> = load(&run.join("checkpoints/last/model.safetensors"))
-        .into_iter()
-        .collect();
-    let wam: HashMap<String, Tensor> = all
-        .iter()
-        .filter(|(k, _)| !k.starts_with("robust_wam."))
-        .map(|(k, v)| (k.clone(), v.clone()))
-        .collect();
-    let model = FastWam::from_tensors(&mcfg, wam, "ck", &Device::Cpu, DType::BF16).unwrap();
-    let p =
-        RobustParams::from_tensors(&all, &cfg.robust, model.action_width(), DType::BF16).unwrap();
-    let extra = p.extra_tokens(&cfg.robust, model.action_horizon()).unwrap();
-    let spec = PolicySpec::read(&run.join("policy.json")).unwrap();
-    Policy::assemble(
-        model,
-        mcfg,
-        Some(extra),
-        spec,
-        run,
-        &Device::Cpu,
-        &PolicyOptions::default(),
-    )
-    .unwrap()
 }
 
 #[test]
@@ -173,7 +140,7 @@ fn bf16_run_resumes_exactly_exports_and_predicts_like_the_training_time_model() 
         "/tests/fixtures/datasets/mw-v30-image"
     )))
     .unwrap();
-    let tp = training_time_policy(&a);
+    let tp = common::training_time_policy(&a, DType::BF16);
     let mut images = BTreeMap::new();
     for cam in tp.cameras() {
         images.insert(cam.clone(), ds.frames(1, cam, &[5]).unwrap().remove(0));

@@ -123,18 +123,7 @@ pub fn extract_tiny_targets(out: &Path) {
 /// `finetune --config configs/robust_tiny.yaml --progress none`, one `--set` per entry of `sets`,
 /// then `extra` arguments.
 pub fn finetune_tiny(sets: &[String], extra: &[&str]) -> std::process::Output {
-    let mut c = bin();
-    c.args([
-        "finetune",
-        "--config",
-        "configs/robust_tiny.yaml",
-        "--progress",
-        "none",
-    ]);
-    for s in sets {
-        c.args(["--set", s]);
-    }
-    c.args(extra).output().unwrap()
+    finetune_tiny_cmd(sets, extra).output().unwrap()
 }
 
 /// `export --checkpoint RUN/checkpoints/last --out OUT`, then `extra` arguments.
@@ -219,4 +208,43 @@ pub fn finetune_tiny_cmd(sets: &[String], extra: &[&str]) -> std::process::Comma
     }
     c.args(extra);
     c
+}
+
+/// The training-time model of a run's last checkpoint (its WAM + queries placed by the run's
+/// config, in `dtype`) as a policy, with the run's policy.json.
+pub fn training_time_policy(run: &Path, dtype: DType) -> robust_wam::policy::Policy {
+    use candle_core::Device;
+    use robust_wam::policy::{Policy, PolicyOptions, PolicySpec};
+    use robust_wam::robust::RobustParams;
+    use robust_wam::train::config::FinetuneConfig;
+    use robust_wam::wam::fastwam::FastWam;
+    use robust_wam::wam::WorldActionModel;
+    use std::collections::{BTreeMap, HashMap};
+
+    let cfg = FinetuneConfig::load(&run.join("config.yaml"), &[]).unwrap();
+    let mcfg = robust_wam::policy::read_model_config(&run.join("model_config.yaml")).unwrap();
+    let ck = run.join("checkpoints/last/model.safetensors");
+    let all: BTreeMap<String, Tensor> = candle_core::safetensors::load(&ck, &Device::Cpu)
+        .unwrap()
+        .into_iter()
+        .collect();
+    let wam: HashMap<String, Tensor> = all
+        .iter()
+        .filter(|(k, _)| !k.starts_with("robust_wam."))
+        .map(|(k, v)| (k.clone(), v.clone()))
+        .collect();
+    let model = FastWam::from_tensors(&mcfg, wam, "ck", &Device::Cpu, dtype).unwrap();
+    let p = RobustParams::from_tensors(&all, &cfg.robust, model.action_width(), dtype).unwrap();
+    let extra = p.extra_tokens(&cfg.robust, model.action_horizon()).unwrap();
+    let spec = PolicySpec::read(&run.join("policy.json")).unwrap();
+    Policy::assemble(
+        model,
+        mcfg,
+        Some(extra),
+        spec,
+        run,
+        &Device::Cpu,
+        &PolicyOptions::default(),
+    )
+    .unwrap()
 }
