@@ -73,21 +73,24 @@ fn losses(run: &Path) -> Vec<(u64, u64)> {
         .collect()
 }
 
-#[test]
-fn bf16_run_resumes_exactly_exports_and_predicts_like_the_training_time_model() {
-    let tmp = tempfile::tempdir().unwrap();
-    let tg = tmp.path().join("targets");
-    extract_tiny_targets(&tg);
-    let (a, b) = (tmp.path().join("a"), tmp.path().join("b"));
-    ok(&finetune_tiny(&sets(&tg, &a), &[]), "finetune bf16");
+/// The checks of a bf16 run with queries, whatever its dataset and cameras: `a` trained
+/// uninterrupted and `b` killed after 2 steps then resumed write the same step-4 checkpoint
+/// (bf16 weights, f32 masters and moments, bit for bit) and metrics; the export of `a`
+/// verifies bit-exactly and is bf16; `predict` from it on `dataset` (episode 1, frame 5) gives
+/// the training-time bf16 model's chunk bit for bit. `run` trains with the given `--set`s.
+fn check_bf16_run(
+    tmp: &Path,
+    dataset: &str,
+    run: impl Fn(&Path, &[&str]) -> std::process::Output,
+    k: usize,
+) {
+    let (a, b) = (tmp.join("a"), tmp.join("b"));
+    ok(&run(&a, &[]), "finetune bf16");
     ok(
-        &finetune_tiny(&sets(&tg, &b), &["--stop-after", "2"]),
+        &run(&b, &["--stop-after", "2"]),
         "finetune bf16 --stop-after 2",
     );
-    ok(
-        &finetune_tiny(&sets(&tg, &b), &["--resume"]),
-        "finetune bf16 --resume",
-    );
+    ok(&run(&b, &["--resume"]), "finetune bf16 --resume");
     assert_eq!(losses(&a), losses(&b), "metrics of the resumed run");
     assert_eq!(losses(&a).len(), 4);
     for f in ["model.safetensors", "training_state/optimizer.safetensors"] {
@@ -98,23 +101,25 @@ fn bf16_run_resumes_exactly_exports_and_predicts_like_the_training_time_model() 
     }
     let m = load(&a.join("checkpoints/000004/model.safetensors"));
     assert!(m.values().all(|t| t.dtype() == DType::BF16));
+    assert_eq!(m["robust_wam.queries"].dims()[0], k, "K query tokens");
     let o = load(&a.join("checkpoints/000004/training_state/optimizer.safetensors"));
     assert_eq!(o["adamw.master.robust_wam.queries"].dtype(), DType::F32);
     assert_eq!(o["adamw.m.robust_wam.queries"].dtype(), DType::F32);
 
     // export verifies itself (actions of the export = the training-time model's, bit for bit)
-    let ex = tmp.path().join("export");
+    let ex = tmp.join("export");
     let log = ok(&export_last(&a, &ex, &[]), "export");
     assert!(log.contains("max |Δ| = 0e0"), "{log}");
     let w = load(&ex.join("model.safetensors"));
     assert!(w.values().all(|t| t.dtype() == DType::BF16));
 
     // predict from the export = the training-time bf16 model on the same dataset frame
-    let out = tmp.path().join("p.json");
+    let out = tmp.join("p.json");
     let o = bin()
         .arg("predict")
         .arg("--checkpoint")
         .arg(&ex)
+        .args(["--dataset", dataset])
         .args(["--episode", "1", "--frame", "5", "--out"])
         .arg(&out)
         .output()
@@ -135,10 +140,9 @@ fn bf16_run_resumes_exactly_exports_and_predicts_like_the_training_time_model() 
         .collect();
     assert_eq!(ours.len(), 8 * 4);
     assert!(ours.iter().all(|x| x.is_finite()));
-    let ds = robust_wam::data::LeRobotDataset::open(Path::new(concat!(
-        env!("CARGO_MANIFEST_DIR"),
-        "/tests/fixtures/datasets/mw-v30-image"
-    )))
+    let ds = robust_wam::data::LeRobotDataset::open(
+        &Path::new(env!("CARGO_MANIFEST_DIR")).join(dataset),
+    )
     .unwrap();
     let tp = common::training_time_policy(&a, DType::BF16);
     let mut images = BTreeMap::new();
@@ -158,4 +162,49 @@ fn bf16_run_resumes_exactly_exports_and_predicts_like_the_training_time_model() 
         ours.iter().map(|x| x.to_bits()).collect::<Vec<_>>(),
         "predict from the bf16 export differs from the training-time bf16 model"
     );
+}
+
+#[test]
+fn bf16_run_resumes_exactly_exports_and_predicts_like_the_training_time_model() {
+    let tmp = tempfile::tempdir().unwrap();
+    let tg = tmp.path().join("targets");
+    extract_tiny_targets(&tg);
+    let run = |out: &Path, extra: &[&str]| finetune_tiny(&sets(&tg, out), extra);
+    check_bf16_run(tmp.path(), "tests/fixtures/datasets/mw-v30-image", run, 8);
+}
+
+/// The Done-when of issue 10 at tiny scale: bf16 with queries on a 3-camera **video** dataset
+/// (`mw-v30-video-3cam`: AV1 corner, mirrored corner and gripper, 96×96 resized to 64×64;
+/// K = T_f × C = 4 × 3 = 12) trains, resumes exactly, exports and predicts like the
+/// training-time model.
+#[test]
+fn bf16_three_camera_video_run_resumes_exactly_exports_and_predicts() {
+    const DS: &str = "tests/fixtures/datasets/mw-v30-video-3cam";
+    const CAMS: &str =
+        "[observation.images.corner,observation.images.corner_mirror,observation.images.gripper]";
+    let tmp = tempfile::tempdir().unwrap();
+    let tg = tmp.path().join("targets");
+    // every 2nd frame halves the extraction; with Δ = 2 the windows starting on stored
+    // frames have all their targets stored, and training uses only those
+    let o = bin()
+        .args(["extract-targets", "--dataset", DS, "--frame-stride", "2"])
+        .args([
+            "--teacher",
+            "tests/fixtures/dinov3/tiny_a",
+            "--progress",
+            "none",
+        ])
+        .arg("--out")
+        .arg(&tg)
+        .output()
+        .unwrap();
+    ok(&o, "extract-targets (3 cameras)");
+    let run = |out: &Path, extra: &[&str]| {
+        let mut s = sets(&tg, out);
+        s.push(format!("data.dataset={DS}"));
+        s.push(format!("data.video_cameras={CAMS}"));
+        s.push(format!("robust.cameras={CAMS}"));
+        finetune_tiny(&s, extra)
+    };
+    check_bf16_run(tmp.path(), DS, run, 12);
 }
