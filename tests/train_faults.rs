@@ -406,6 +406,43 @@ fn image_size_that_the_model_cannot_take_is_refused_before_anything() {
     assert!(!run.exists());
 }
 
+/// A start refused late (after the run directory was opened: the VAE or the base checkpoint
+/// cannot be read) leaves no run directory behind, so the corrected rerun needs no
+/// `--overwrite`; with `--overwrite` over a finished run the old run is left intact.
+#[test]
+fn a_start_refused_late_leaves_nothing_behind_and_loses_nothing() {
+    let tmp = tempfile::tempdir().unwrap();
+    let run = tmp.path().join("run");
+    for bad in [
+        "model.vae=/nonexistent/vae.safetensors",
+        "model.checkpoint=/nonexistent/wam.safetensors",
+    ] {
+        let o = finetune(&run, &[bad], &[]);
+        let e = stderr(&o);
+        assert_eq!(code(&o), 1, "{e}");
+        let key = bad.split('=').next().unwrap();
+        assert!(e.contains(key) && e.contains("/nonexistent/"), "{e}");
+        assert!(
+            !run.exists(),
+            "{bad}: a refused start left {}",
+            run.display()
+        );
+    }
+    let done = finished_run(tmp.path(), "done");
+    let before = snapshot(&done);
+    let o = finetune(
+        &done,
+        &["model.vae=/nonexistent/vae.safetensors"],
+        &["--overwrite"],
+    );
+    assert_eq!(code(&o), 1, "{}", stderr(&o));
+    assert_eq!(
+        snapshot(&done),
+        before,
+        "--overwrite refused late changed the old run"
+    );
+}
+
 /// Copy the parquet file `src` to `dst` column by column (values and levels as read), with
 /// An in-place edit of one column's values.
 type Edit<'a, V> = dyn Fn(&mut Vec<V>) + 'a;

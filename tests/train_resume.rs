@@ -176,8 +176,13 @@ fn stopped_and_resumed_run_equals_an_uninterrupted_one() {
     // an existing run is refused without --resume / --overwrite
     let e = RunDir::open(&b, RunMode::Fresh).unwrap_err().to_string();
     assert!(e.contains("--resume") && e.contains("--overwrite"), "{e}");
-    assert!(RunDir::open(&b, RunMode::Overwrite).is_ok());
+    // --overwrite removes the old run only at the first write: a start refused after `open`
+    // (missing VAE, bad checkpoint) leaves it intact
+    let (dir, _) = RunDir::open(&b, RunMode::Overwrite).unwrap();
+    assert!(b.join("checkpoints/000006").exists());
+    dir.create().unwrap();
     assert!(!b.join("checkpoints/000006").exists());
+    assert!(b.join("checkpoints").is_dir());
     let e = RunDir::open(&tmp.path().join("c"), RunMode::Resume)
         .unwrap_err()
         .to_string();

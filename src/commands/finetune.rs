@@ -152,7 +152,8 @@ pub fn run(args: FinetuneArgs) -> anyhow::Result<()> {
         None => FastWam::random(&mcfg, cfg.model.init_seed, &device, dtype)?,
     };
     let (vae_path, vae_cfg) = vae_of(&cfg)?;
-    let vae = load_vae(&vae_path, &vae_cfg, &device)?;
+    let vae = load_vae(&vae_path, &vae_cfg, &device)
+        .with_context(|| format!("model.vae {}", vae_path.display()))?;
     let params = (cfg.robust.num_queries() > 0)
         .then(|| {
             RobustParams::init(

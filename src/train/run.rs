@@ -59,9 +59,14 @@ pub struct TrainingState {
 }
 
 /// A run directory.
-#[derive(Debug, Clone)]
+#[derive(Debug)]
 pub struct RunDir {
     root: PathBuf,
+    /// `Overwrite` was asked for: the old directory is removed at the first write, not at
+    /// `open`, so a start refused after `open` (a missing VAE, a bad checkpoint) loses nothing.
+    overwrite_pending: std::sync::atomic::AtomicBool,
+    /// The directory exists (`create` ran).
+    created: std::sync::atomic::AtomicBool,
 }
 
 fn io_err(path: &Path) -> impl FnOnce(std::io::Error) -> TrainError + '_ {
@@ -71,10 +76,25 @@ fn io_err(path: &Path) -> impl FnOnce(std::io::Error) -> TrainError + '_ {
     }
 }
 
+impl Clone for RunDir {
+    fn clone(&self) -> Self {
+        use std::sync::atomic::Ordering::SeqCst;
+        RunDir {
+            root: self.root.clone(),
+            overwrite_pending: self.overwrite_pending.load(SeqCst).into(),
+            created: self.created.load(SeqCst).into(),
+        }
+    }
+}
+
 impl RunDir {
     /// Open `root` for a run. `Fresh` refuses a non-empty directory; `Resume` needs a
-    /// `checkpoints/last`; `Overwrite` removes the directory first. Returns the run dir and,
-    /// for `Resume`, the checkpoint to continue from.
+    /// `checkpoints/last`; `Overwrite` replaces the directory. Returns the run dir and, for
+    /// `Resume`, the checkpoint to continue from.
+    ///
+    /// Nothing is created or removed here: the directory is made (and, for `Overwrite`, the
+    /// old one removed) by [`RunDir::create`], which the first write calls. So a start refused
+    /// between `open` and training leaves no run directory behind and the old run intact.
     pub fn open(root: &Path, mode: RunMode) -> Result<(Self, Option<PathBuf>), TrainError> {
         // an empty `checkpoints/` is what a start refused before training leaves: still empty
         let empty_dir = |d: &Path| fs::read_dir(d).is_ok_and(|mut e| e.next().is_none());
@@ -85,20 +105,32 @@ impl RunDir {
                 .any(|e| !(e.file_name() == "checkpoints" && empty_dir(&e.path())));
         let run = RunDir {
             root: root.to_path_buf(),
+            overwrite_pending: (mode == RunMode::Overwrite).into(),
+            created: false.into(),
         };
         let resume_from = match mode {
             RunMode::Fresh if non_empty => {
                 return Err(TrainError::Exists(root.display().to_string()));
             }
-            RunMode::Overwrite if root.exists() => {
-                fs::remove_dir_all(root).map_err(io_err(root))?;
-                None
-            }
             RunMode::Resume => Some(run.last_checkpoint().ok_or_else(|| run.why_no_last())?),
             _ => None,
         };
-        fs::create_dir_all(root.join("checkpoints")).map_err(io_err(root))?;
         Ok((run, resume_from))
+    }
+
+    /// Make the run directory (`RUN/checkpoints/`), first removing the old one when `open` was
+    /// asked to overwrite. Idempotent; every write calls it.
+    pub fn create(&self) -> Result<(), TrainError> {
+        use std::sync::atomic::Ordering::SeqCst;
+        if self.created.load(SeqCst) {
+            return Ok(());
+        }
+        if self.overwrite_pending.swap(false, SeqCst) && self.root.exists() {
+            fs::remove_dir_all(&self.root).map_err(io_err(&self.root))?;
+        }
+        fs::create_dir_all(self.root.join("checkpoints")).map_err(io_err(&self.root))?;
+        self.created.store(true, SeqCst);
+        Ok(())
     }
 
     /// The run directory.
@@ -113,6 +145,7 @@ impl RunDir {
 
     /// Write the resolved config (`config.yaml`).
     pub fn write_config(&self, yaml: &str) -> Result<(), TrainError> {
+        self.create()?;
         let p = self.root.join("config.yaml");
         atomic_write(&p, yaml.as_bytes()).map_err(io_err(&p))
     }
@@ -120,6 +153,7 @@ impl RunDir {
     /// Append one JSON line to `metrics.jsonl`.
     pub fn append_metrics(&self, line: &serde_json::Value) -> Result<(), TrainError> {
         use std::io::Write;
+        self.create()?;
         let p = self.metrics_path();
         let mut f = fs::OpenOptions::new()
             .create(true)
@@ -214,6 +248,7 @@ impl RunDir {
         opt: &AdamW,
         state: &TrainingState,
     ) -> Result<PathBuf, TrainError> {
+        self.create()?;
         let ck = self.root.join("checkpoints");
         let name = format!("{step:06}");
         let tmp = ck.join(format!(".{name}.partial"));
