@@ -9,7 +9,7 @@
 //!    Rust's `char::is_whitespace`), then `str.strip()` (`str.isspace`, which also counts
 //!    U+001C–U+001F).
 
-use super::html_entities::{HTML5_ENTITIES, INVALID_CHARREFS, INVALID_CODEPOINTS};
+use super::charrefs::{INVALID_CHARREFS, INVALID_CODEPOINTS};
 
 /// FastWAM's `clean='whitespace'` text cleaning.
 pub fn clean_whitespace(text: &str) -> String {
@@ -41,11 +41,15 @@ fn py_strip(s: &str) -> &str {
     s.trim_matches(py_isspace)
 }
 
+/// The replacement of the named reference `name` (without the `&`, with its `;` if any): the
+/// WHATWG table of the `htmlize` crate, keyed by `&name`.
 fn entity(name: &str) -> Option<&'static str> {
-    HTML5_ENTITIES
-        .binary_search_by(|(k, _)| k.cmp(&name))
-        .ok()
-        .map(|i| HTML5_ENTITIES[i].1)
+    let mut key = Vec::with_capacity(name.len() + 1);
+    key.push(b'&');
+    key.extend_from_slice(name.as_bytes());
+    htmlize::ENTITIES
+        .get(key.as_slice())
+        .and_then(|v| std::str::from_utf8(v).ok())
 }
 
 /// Python's `html.unescape`.
@@ -146,10 +150,30 @@ mod tests {
     use super::*;
 
     #[test]
-    fn table_is_sorted_for_binary_search() {
-        assert!(HTML5_ENTITIES.windows(2).all(|w| w[0].0 < w[1].0));
+    fn tables_are_sorted_for_binary_search() {
         assert!(INVALID_CHARREFS.windows(2).all(|w| w[0].0 < w[1].0));
         assert!(INVALID_CODEPOINTS.windows(2).all(|w| w[0] < w[1]));
+    }
+
+    /// htmlize's named-reference table is Python's `html.entities.html5`: the same 2231 names
+    /// (106 legacy ones without `;`), multi-codepoint replacements included.
+    #[test]
+    fn named_references_are_pythons_table() {
+        assert_eq!(htmlize::ENTITIES.len(), 2231);
+        let bare = htmlize::ENTITIES
+            .keys()
+            .filter(|k| !k.ends_with(b";"))
+            .count();
+        assert_eq!(bare, 106);
+        assert_eq!(entity("AElig"), Some("\u{c6}"));
+        assert_eq!(entity("amp"), Some("&"));
+        assert_eq!(entity("NotNestedGreaterGreater;"), Some("\u{2aa2}\u{338}"));
+        assert_eq!(entity("nosuch;"), None);
+        // the legacy longest-prefix rule and the numeric fix-ups, as Python gives them
+        assert_eq!(
+            html_unescape("&notit; &ampx &#x80; &#1; &#xD800;"),
+            "\u{ac}it; &x \u{20ac}  \u{fffd}"
+        );
     }
 
     #[test]

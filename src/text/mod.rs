@@ -16,11 +16,11 @@
 //!   and a safetensors twin.
 
 pub mod cache;
+mod charrefs;
 pub mod clean;
 pub mod config;
 pub mod encoder;
 pub mod fixture;
-mod html_entities;
 pub mod pipeline;
 mod streamed;
 pub mod tokenizer;
