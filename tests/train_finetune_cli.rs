@@ -104,3 +104,74 @@ fn finetune_resume_matches_uninterrupted_run() {
         .unwrap();
     assert!(!o.status.success());
 }
+
+/// `data.stats`: a FastWAM `dataset_stats.json` (the reference's format, written here as
+/// `save_dataset_stats_to_json` writes it) replaces the statistics computed from the dataset:
+/// the run's policy.json carries the file's global min/max; a file whose widths do not fit the
+/// dataset is refused at start naming the file and both widths, and leaves no run behind.
+#[test]
+fn data_stats_from_a_reference_file_replace_the_dataset_statistics() {
+    let tmp = tempfile::tempdir().unwrap();
+    let stats = |action_dims: usize| {
+        let amin: Vec<f32> = (0..action_dims).map(|i| -2.0 - i as f32 * 0.25).collect();
+        let amax: Vec<f32> = (0..action_dims).map(|i| 2.0 + i as f32 * 0.5).collect();
+        let smin: Vec<f32> = (0..18).map(|i| -10.0 + i as f32).collect();
+        let smax: Vec<f32> = (0..18).map(|i| 10.0 + i as f32).collect();
+        let entry = |lo: &Vec<f32>, hi: &Vec<f32>| {
+            serde_json::json!({
+                "stepwise_min": [lo], "stepwise_max": [hi], "global_min": lo, "global_max": hi,
+                "stepwise_q01": [lo], "stepwise_q99": [hi], "global_q01": lo, "global_q99": hi,
+                "stepwise_mean": [lo], "stepwise_std": [hi], "global_mean": lo, "global_std": hi,
+            })
+        };
+        serde_json::json!({
+            "state": {"default": entry(&smin, &smax)},
+            "action": {"default": entry(&amin, &amax)},
+            "num_episodes": 9, "num_transition": 552,
+        })
+    };
+    let good = tmp.path().join("dataset_stats.json");
+    std::fs::write(&good, serde_json::to_string_pretty(&stats(4)).unwrap()).unwrap();
+    let run = tmp.path().join("run");
+    let sets = |file: &Path, out: &Path| {
+        vec![
+            "robust.ablation=baseline".to_string(),
+            format!("data.stats={}", file.display()),
+            format!("train.output_dir={}", out.display()),
+            "train.steps=1".into(),
+        ]
+    };
+    let o = common::finetune_tiny(&sets(&good, &run), &[]);
+    common::ok(&o, "finetune with data.stats");
+    let pj: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(run.join("policy.json")).unwrap()).unwrap();
+    let want = stats(4);
+    assert_eq!(
+        pj["action_stats"]["min"],
+        want["action"]["default"]["global_min"]
+    );
+    assert_eq!(
+        pj["action_stats"]["max"],
+        want["action"]["default"]["global_max"]
+    );
+    assert_eq!(
+        pj["state_stats"]["min"],
+        want["state"]["default"]["global_min"]
+    );
+    assert_eq!(
+        pj["state_stats"]["max"],
+        want["state"]["default"]["global_max"]
+    );
+
+    let bad = tmp.path().join("stats_7d.json");
+    std::fs::write(&bad, serde_json::to_string(&stats(7)).unwrap()).unwrap();
+    let run2 = tmp.path().join("run2");
+    let o = common::finetune_tiny(&sets(&bad, &run2), &[]);
+    let e = String::from_utf8_lossy(&o.stderr);
+    assert!(!o.status.success());
+    assert!(
+        e.contains("stats_7d.json") && e.contains("7 dimensions") && e.contains("has 4"),
+        "{e}"
+    );
+    assert!(!run2.exists());
+}

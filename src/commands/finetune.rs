@@ -90,6 +90,24 @@ pub fn run(args: FinetuneArgs) -> anyhow::Result<()> {
     let facts = DataFacts::gather(&ds, targets.as_ref(), mfacts)?;
     cfg.validate_against(&facts)?;
     cfg.validate_image_size(mcfg.pixel_multiple())?;
+    // the base checkpoint's own normalisation, checked before anything heavy is loaded
+    let given_stats = match &cfg.data.stats {
+        Some(p) => {
+            let width = |key: &str| {
+                facts
+                    .columns
+                    .iter()
+                    .find(|(k, _)| k == key)
+                    .map_or(0, |c| c.1)
+            };
+            Some(crate::wam::fastwam::stats::read_dataset_stats(
+                p,
+                width(&cfg.data.action_key),
+                width(&cfg.data.state_key),
+            )?)
+        }
+        None => None,
+    };
     if targets.is_some() && cfg.data.teacher_sha256.is_none() {
         // recorded in the run's config.yaml: a resume with another teacher's targets is refused
         cfg.data.teacher_sha256 = Some(facts.target_teacher_sha256.clone());
@@ -203,6 +221,16 @@ pub fn run(args: FinetuneArgs) -> anyhow::Result<()> {
     };
     let text = spec.text.clone();
     let mut inner = LeRobotSource::new(ds, targets, cfg.robust.clone(), vae, spec, device)?;
+    if let Some((a, s)) = given_stats {
+        eprintln!(
+            "normalisation statistics from {} (data.stats)",
+            cfg.data
+                .stats
+                .as_ref()
+                .map_or(String::new(), |p| p.display().to_string())
+        );
+        inner.set_stats(a, s)?;
+    }
     if cfg.robust.num_queries() > 0 && facts.target_stride > 1 {
         eprintln!(
             "targets stored every {s} frames (extract-targets --frame-stride {s}): windows start \

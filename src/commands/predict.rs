@@ -143,11 +143,21 @@ pub fn policy_from_config(
         Ok(MinMax::of(&all, dim))
     };
     let (vae, vae_config) = super::finetune::vae_of(&cfg)?;
+    let (mut action_stats, mut state_stats) =
+        (stats(&cfg.data.action_key)?, stats(&cfg.data.state_key)?);
+    if let Some(p) = &cfg.data.stats {
+        // the base checkpoint's own normalisation (FastWAM's dataset_stats.json)
+        (action_stats, state_stats) = crate::wam::fastwam::stats::read_dataset_stats(
+            p,
+            action_stats.dim(),
+            state_stats.dim(),
+        )?;
+    }
     let spec = super::finetune::policy_spec(
         &cfg,
         super::finetune::text_spec(&cfg, mcfg.video_dit_config.text_dim)?,
-        stats(&cfg.data.action_key)?,
-        stats(&cfg.data.state_key)?,
+        action_stats,
+        state_stats,
         vae,
         vae_config,
     );

@@ -32,6 +32,7 @@ const PATH_KEYS: &[&str] = &[
     "data.dataset",
     "data.targets",
     "data.text.dir",
+    "data.stats",
 ];
 
 /// One key whose value differs between the run's config and the new one.

@@ -175,6 +175,11 @@ pub struct DataSection {
     /// `config.yaml` at start, so a resume with targets of another teacher is refused.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub teacher_sha256: Option<String>,
+    /// The normalisation statistics of the base checkpoint's own training (the family's stats
+    /// file, e.g. FastWAM's `dataset_stats.json`) instead of statistics computed from this
+    /// dataset. `null`: computed from the dataset.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub stats: Option<PathBuf>,
 }
 
 fn d_eval_samples() -> usize {

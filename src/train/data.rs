@@ -184,6 +184,23 @@ impl LeRobotSource {
         })
     }
 
+    /// Normalise with these statistics instead of the ones computed from the dataset (the base
+    /// checkpoint's own, `data.stats`). Their widths must be the dataset's.
+    pub fn set_stats(&mut self, action: MinMax, state: MinMax) -> Result<(), TrainError> {
+        if action.dim() != self.action_dim || state.dim() != self.state_dim {
+            return Err(data_err(format!(
+                "data.stats: {} action and {} state dimensions, the dataset has {} and {}",
+                action.dim(),
+                state.dim(),
+                self.action_dim,
+                self.state_dim
+            )));
+        }
+        self.action_stats = action;
+        self.state_stats = state;
+        Ok(())
+    }
+
     /// The action statistics (saved with the run for inference, `policy.json`).
     pub fn action_stats(&self) -> &MinMax {
         &self.action_stats
