@@ -303,13 +303,19 @@ impl Progress {
 
 /// Parse a `--device` value: `cpu`, `cuda`, `cuda:N` or `metal`.
 pub fn parse_device(name: &str) -> anyhow::Result<candle_core::Device> {
+    parse_device_from(name, "--device")
+}
+
+/// [`parse_device`] for a value that came from `origin` (`--device`, or a config key such as
+/// `train.device`): errors name where the value came from, so the user fixes the right place.
+pub fn parse_device_from(name: &str, origin: &str) -> anyhow::Result<candle_core::Device> {
     use candle_core::Device;
     let lower = name.trim().to_ascii_lowercase();
     let (kind, ordinal) = match lower.split_once(':') {
         Some((k, i)) => (
             k.to_string(),
             i.parse::<usize>().map_err(|_| {
-                anyhow::anyhow!("--device {name:?}: the part after ':' must be a GPU number")
+                anyhow::anyhow!("{origin} {name:?}: the part after ':' must be a GPU number")
             })?,
         ),
         None => (lower.clone(), 0),
@@ -318,14 +324,14 @@ pub fn parse_device(name: &str) -> anyhow::Result<candle_core::Device> {
         "cpu" => Ok(Device::Cpu),
         "cuda" | "gpu" => Device::new_cuda(ordinal).map_err(|e| {
             anyhow::anyhow!(
-                "--device {name}: {e}. A CUDA device needs a build with `--features cuda` \
+                "{origin} {name}: {e}. A CUDA device needs a build with `--features cuda` \
                  and a visible GPU"
             )
         }),
         "metal" => Device::new_metal(ordinal).map_err(|e| {
-            anyhow::anyhow!("--device {name}: {e}. Metal needs a macOS build with Metal support")
+            anyhow::anyhow!("{origin} {name}: {e}. Metal needs a macOS build with Metal support")
         }),
-        _ => anyhow::bail!("--device {name:?}: expected cpu, cuda, cuda:N or metal"),
+        _ => anyhow::bail!("{origin} {name:?}: expected cpu, cuda, cuda:N or metal"),
     }
 }
 

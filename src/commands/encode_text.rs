@@ -68,7 +68,7 @@ pub struct EncodeTextArgs {
     #[arg(long)]
     pub tokenizer: Option<PathBuf>,
     /// Cache directory (created); files already there are skipped unless --overwrite.
-    #[arg(long)]
+    #[arg(long, visible_alias = "output-dir")]
     pub out: PathBuf,
     /// Compute dtype.
     #[arg(long, value_enum, default_value_t = TextDtype::Bf16)]

@@ -32,7 +32,7 @@ pub struct ExportArgs {
     #[arg(long)]
     pub checkpoint: PathBuf,
     /// Output directory (created; must not hold an export already).
-    #[arg(long)]
+    #[arg(long, visible_alias = "output-dir")]
     pub out: PathBuf,
     /// The run's config (default: `config.yaml` two levels above the checkpoint).
     #[arg(long)]

@@ -62,7 +62,7 @@ pub struct ExtractTargetsArgs {
     #[arg(long, value_delimiter = ',')]
     pub cameras: Vec<String>,
     /// Output directory (created; an existing one made with the same settings is resumed).
-    #[arg(long)]
+    #[arg(long, visible_alias = "output-dir")]
     pub out: PathBuf,
     /// Images per teacher forward.
     #[arg(long, default_value_t = 8)]

@@ -5,7 +5,7 @@
 
 use std::path::{Path, PathBuf};
 
-use anyhow::{bail, Context};
+use anyhow::Context;
 use candle_core::DType;
 use clap::Args;
 
@@ -19,7 +19,7 @@ use crate::train::prefetch::Prefetch;
 use crate::train::run::{RunDir, RunMode};
 use crate::train::trainer::BatchSource;
 use crate::train::trainer::{LoopConfig, Trainer};
-use crate::util::{parse_device, ProgressMode};
+use crate::util::{parse_device_from, ProgressMode};
 use crate::wam::fastwam::config::FastWamConfig;
 use crate::wam::fastwam::vae::VaeConfig;
 use crate::wam::fastwam::FastWam;
@@ -48,14 +48,41 @@ pub struct FinetuneArgs {
     /// train.log_every, train.save_every, train.eval_every, train.eval_samples, train.device.
     #[arg(long = "allow-config-change", value_name = "KEY", requires = "resume")]
     pub allow_config_change: Vec<String>,
-    /// Progress display: auto (bar on a terminal, lines otherwise), bar, lines, none.
-    #[arg(long, default_value = "auto")]
-    pub progress: String,
+    /// Progress display: a bar on a terminal, plain lines otherwise (auto), or forced.
+    #[arg(long, value_enum, default_value_t = ProgressMode::Auto)]
+    pub progress: ProgressMode,
+    /// Device (`cpu`, `cuda`, `cuda:N`, `metal`), overriding the config's `train.device`
+    /// (with --resume it may differ from the run's).
+    #[arg(long)]
+    pub device: Option<String>,
+    /// The run directory, overriding the config's `train.output_dir`.
+    #[arg(long, visible_alias = "output-dir")]
+    pub out: Option<PathBuf>,
+    /// Print the resolved config (the file, its paths resolved against its directory, every
+    /// --set, --device and --out applied) as YAML and exit without training.
+    #[arg(long)]
+    pub print_config: bool,
+}
+
+/// The config of a `finetune` command line: the file, `--set`, then `--device` and `--out`.
+pub fn resolved_config(args: &FinetuneArgs) -> anyhow::Result<FinetuneConfig> {
+    let mut cfg = FinetuneConfig::load(&args.config, &args.set)?;
+    if let Some(d) = &args.device {
+        cfg.train.device = d.clone();
+    }
+    if let Some(o) = &args.out {
+        cfg.train.output_dir = o.clone();
+    }
+    Ok(cfg)
 }
 
 /// Run the command.
 pub fn run(args: FinetuneArgs) -> anyhow::Result<()> {
-    let mut cfg = FinetuneConfig::load(&args.config, &args.set)?;
+    let mut cfg = resolved_config(&args)?;
+    if args.print_config {
+        print!("{}", cfg.to_yaml());
+        return Ok(());
+    }
     cfg.validate()?;
     let mtext = std::fs::read_to_string(&cfg.model.config)
         .with_context(|| format!("model.config {}", cfg.model.config.display()))?;
@@ -64,14 +91,14 @@ pub fn run(args: FinetuneArgs) -> anyhow::Result<()> {
     // Δ, T_f and the horizon against the model's frame layout, before the device or any data
     let mfacts = mcfg.facts(cfg.data.action_video_freq_ratio);
     cfg.validate_model(&mfacts)?;
-    let progress = match args.progress.as_str() {
-        "auto" => ProgressMode::Auto,
-        "bar" => ProgressMode::Bar,
-        "lines" => ProgressMode::Lines,
-        "none" => ProgressMode::None,
-        o => bail!("--progress {o}: use auto, bar, lines or none"),
+    let progress = args.progress;
+    let device = match &args.device {
+        Some(d) => parse_device_from(d, "--device")?,
+        None => parse_device_from(
+            &cfg.train.device,
+            "config key train.device (or pass --device)",
+        )?,
     };
-    let device = parse_device(&cfg.train.device)?;
     let dtype = if cfg.model.dtype == "bf16" {
         DType::BF16
     } else {
@@ -113,8 +140,12 @@ pub fn run(args: FinetuneArgs) -> anyhow::Result<()> {
                 saved_path.display()
             )
         })?;
-        let changes =
-            crate::train::compat::check(&saved, &cfg, &args.allow_config_change, &saved_path)
+        // an explicit --device is a wish to change it
+        let mut allow = args.allow_config_change.clone();
+        if args.device.is_some() {
+            allow.push("train.device".into());
+        }
+        let changes = crate::train::compat::check(&saved, &cfg, &allow, &saved_path)
                 .map_err(anyhow::Error::msg)?;
         for c in &changes {
             eprintln!("resume: {} changes from {} to {}", c.key, c.was, c.now);

@@ -10,9 +10,18 @@ pub mod parity;
 pub mod predict;
 pub mod serve;
 
+/// `robust-wam --version`: the crate version and the git commit it was built from (`unknown`
+/// when built outside a git checkout, e.g. from a crates.io tarball).
+pub const VERSION: &str = concat!(
+    env!("CARGO_PKG_VERSION"),
+    " (git ",
+    env!("ROBUST_WAM_GIT_HASH"),
+    ")"
+);
+
 /// Post-train video World-Action Models with Robust-WAM.
 #[derive(Debug, Parser)]
-#[command(name = "robust-wam", version, about, long_about = None)]
+#[command(name = "robust-wam", version = VERSION, about, long_about = None)]
 pub struct Cli {
     #[command(subcommand)]
     command: Command,

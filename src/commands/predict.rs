@@ -115,7 +115,7 @@ pub struct PredictArgs {
     /// The task instruction (given-input mode; in dataset mode it overrides the episode's task).
     #[arg(long)]
     pub prompt: Option<String>,
-    /// Also write the result as JSON here.
+    /// Also write the result as JSON to this file.
     #[arg(long)]
     pub out: Option<PathBuf>,
 }
