@@ -3,13 +3,15 @@
 # action_video_freq_ratio 4, umT5-xxl text cache; the paper's K = T_f × C = 8 × 2 = 16 queries
 # at τ_j = 4j (Δ = 4) and DINOv3 ViT-B/16 targets (d_z = 768). FastWAM's recipe: AdamW lr 1e-4,
 # betas (0.9, 0.95), wd 1e-2, cosine with 5 % warm-up and a 1 % floor, clip 1.0, bf16, batch 16.
+# Relative paths below are relative to this file's directory (configs/), not the working
+# directory; a hub id (org/name[@rev]) works for model.checkpoint, model.vae and data.dataset.
 name: robust_fastwam_libero
 model:
   family: fastwam
-  config: configs/fastwam_libero.yaml
+  config: fastwam_libero.yaml
   # the released FastWAM-LIBERO weights (huggingface.co/yuanty/fastwam, see docs/finetune.md)
-  checkpoint: checkpoints/fastwam_release/libero_uncond_2cam224.pt
-  vae: checkpoints/Wan2.2-TI2V-5B/Wan2.2_VAE.pth
+  checkpoint: ../checkpoints/fastwam_release/libero_uncond_2cam224.pt
+  vae: ../checkpoints/Wan2.2-TI2V-5B/Wan2.2_VAE.pth
   dtype: bf16
   vae_config:
     dim: 160
@@ -18,8 +20,8 @@ model:
     num_res_blocks: 2
     temperal_downsample: [false, true, true]
 data:
-  dataset: data/libero_lerobot
-  targets: runs/targets/libero
+  dataset: ../data/libero_lerobot
+  targets: ../runs/targets/libero
   action_key: action
   state_key: observation.state
   video_cameras: [observation.images.image, observation.images.wrist_image]
@@ -27,7 +29,7 @@ data:
   action_video_freq_ratio: 4
   text:
     kind: umt5_cache
-    dir: data/libero_lerobot/text_embeds
+    dir: ../data/libero_lerobot/text_embeds
   # the 6 delta eef-pose dims are zeroed on padded steps (the reference's delta_action_dim_mask)
   delta_action_dims: [0, 1, 2, 3, 4, 5]
 robust:
@@ -52,5 +54,5 @@ train:
   log_every: 50
   save_every: 2000
   eval_every: 0
-  output_dir: runs/robust_fastwam_libero
+  output_dir: ../runs/robust_fastwam_libero
   device: cuda

@@ -12,13 +12,15 @@
 # 0.7 M weights fewer of ~0.5 B). Targets:
 #   robust-wam extract-targets --dataset tests/fixtures/datasets/mw-v30-image \
 #     --teacher tests/fixtures/dinov3/tiny_a --out runs/targets/mw-v30-image
+# Relative paths below are relative to this file's directory (configs/), not the working
+# directory; a hub id (org/name[@rev]) works for model.checkpoint, model.vae and data.dataset.
 name: robust_fastwam_libero_2layer
 model:
   family: fastwam
-  config: configs/fastwam_libero_2layer.yaml
+  config: fastwam_libero_2layer.yaml
   checkpoint: null
   init_seed: 0
-  vae: tests/fixtures/fastwam/vae_encode.safetensors
+  vae: ../tests/fixtures/fastwam/vae_encode.safetensors
   vae_config:
     dim: 8
     z_dim: 48
@@ -27,8 +29,8 @@ model:
     temperal_downsample: [false, true, true]
   dtype: f32
 data:
-  dataset: tests/fixtures/datasets/mw-v30-image
-  targets: runs/targets/mw-v30-image
+  dataset: ../tests/fixtures/datasets/mw-v30-image
+  targets: ../runs/targets/mw-v30-image
   action_key: action
   state_key: observation.state
   video_cameras: [observation.images.corner, observation.images.gripper]
@@ -60,5 +62,5 @@ train:
   log_every: 1
   save_every: 1000
   eval_every: 0
-  output_dir: runs/scale_2layer
+  output_dir: ../runs/scale_2layer
   device: cpu

@@ -6,13 +6,15 @@
 # at image_size each (here 3 × 224×224 → 224×672) and min/max-normalises; the reference lays
 # them out as cam_high 256×320 above the two wrists 128×160 (384×320) and uses z-score
 # normalisation, so a reference RoboTwin checkpoint sees a different image layout here.
+# Relative paths below are relative to this file's directory (configs/), not the working
+# directory; a hub id (org/name[@rev]) works for model.checkpoint, model.vae and data.dataset.
 name: robust_fastwam_robotwin
 model:
   family: fastwam
-  config: configs/fastwam_robotwin.yaml
+  config: fastwam_robotwin.yaml
   # the released FastWAM-RoboTwin weights (huggingface.co/yuanty/fastwam)
-  checkpoint: checkpoints/fastwam_release/robotwin_uncond_3cam_384.pt
-  vae: checkpoints/Wan2.2-TI2V-5B/Wan2.2_VAE.pth
+  checkpoint: ../checkpoints/fastwam_release/robotwin_uncond_3cam_384.pt
+  vae: ../checkpoints/Wan2.2-TI2V-5B/Wan2.2_VAE.pth
   dtype: bf16
   vae_config:
     dim: 160
@@ -21,8 +23,8 @@ model:
     num_res_blocks: 2
     temperal_downsample: [false, true, true]
 data:
-  dataset: data/robotwin_lerobot
-  targets: runs/targets/robotwin
+  dataset: ../data/robotwin_lerobot
+  targets: ../runs/targets/robotwin
   action_key: action
   state_key: observation.state
   video_cameras: [observation.images.cam_high, observation.images.cam_left_wrist, observation.images.cam_right_wrist]
@@ -30,7 +32,7 @@ data:
   action_video_freq_ratio: 4
   text:
     kind: umt5_cache
-    dir: data/robotwin_lerobot/text_embeds
+    dir: ../data/robotwin_lerobot/text_embeds
 robust:
   t_f: 8
   cameras: [observation.images.cam_high, observation.images.cam_left_wrist, observation.images.cam_right_wrist]
@@ -53,5 +55,5 @@ train:
   log_every: 50
   save_every: 2000
   eval_every: 0
-  output_dir: runs/robust_fastwam_robotwin
+  output_dir: ../runs/robust_fastwam_robotwin
   device: cuda

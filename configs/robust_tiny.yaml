@@ -7,13 +7,15 @@
 # Consistent with the model's frame layout (checked at start, docs/finetune.md): with
 # action_video_freq_ratio 1 the clip's 8 future video frames are every action step, Δ = 2 is a
 # multiple of that stride and T_f·Δ = 8 = L, so the targets are every other predicted frame.
+# Relative paths below are relative to this file's directory (configs/), not the working
+# directory; a hub id (org/name[@rev]) works for model.checkpoint, model.vae and data.dataset.
 name: robust_tiny
 model:
   family: fastwam
-  config: configs/robust_tiny_model.yaml
+  config: robust_tiny_model.yaml
   checkpoint: null
   init_seed: 0
-  vae: tests/fixtures/fastwam/vae_encode.safetensors
+  vae: ../tests/fixtures/fastwam/vae_encode.safetensors
   vae_config:
     dim: 8
     z_dim: 48
@@ -22,8 +24,8 @@ model:
     temperal_downsample: [false, true, true]
   dtype: f32
 data:
-  dataset: tests/fixtures/datasets/mw-v30-image
-  targets: runs/targets/mw-v30-image
+  dataset: ../tests/fixtures/datasets/mw-v30-image
+  targets: ../runs/targets/mw-v30-image
   action_key: action
   state_key: observation.state
   video_cameras: [observation.images.corner, observation.images.gripper]
@@ -57,5 +59,5 @@ train:
   log_every: 5
   save_every: 20
   eval_every: 0
-  output_dir: runs/robust_tiny
+  output_dir: ../runs/robust_tiny
   device: cpu

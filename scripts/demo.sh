@@ -24,13 +24,14 @@ rm -rf "$OUT/export"
 "$BIN" export --checkpoint "$OUT/run/checkpoints/last" --out "$OUT/export"
 
 echo "== 4/4 predict: an action chunk for episode 1, frame 10"
-"$BIN" predict --checkpoint "$OUT/export" --episode 1 --frame 10 --out "$OUT/prediction.json"
+"$BIN" predict --checkpoint "$OUT/export" --dataset "$DATASET" --episode 1 --frame 10 \
+    --out "$OUT/prediction.json"
 
 cat <<MSG
 
 artifacts:
   targets        $OUT/targets            (manifest.json + one safetensors per episode)
   run            $OUT/run                (config.yaml, policy.json, metrics.jsonl, loss_curve.png, checkpoints/)
-  export         $OUT/export             (model.safetensors, robust_wam.json, policy.json, model_config.yaml)
+  export         $OUT/export             (model.safetensors, robust_wam.json, policy.json, model_config.yaml, vae.safetensors, README.md, config.json)
   prediction     $OUT/prediction.json
 MSG

@@ -71,6 +71,22 @@ pub enum HubError {
         cache: PathBuf,
     },
 
+    /// A repo id (dataset, policy, checkpoint, VAE) was found in none of the places searched.
+    #[error(
+        "{what} {arg:?}: not found; tried {}; {hint}",
+        tried.join(", then ")
+    )]
+    NotFoundIn {
+        /// What was looked for (`--dataset`, `model.checkpoint`, ...).
+        what: String,
+        /// What the user passed.
+        arg: String,
+        /// Every place searched, in order.
+        tried: Vec<String>,
+        /// How to fix it.
+        hint: String,
+    },
+
     /// Downloading a file failed.
     #[error(
         "cannot download {file} from {repo} (revision {revision}): {msg}{hint}",
@@ -154,6 +170,9 @@ pub struct HubOptions {
     pub endpoint: Option<String>,
     /// Show download progress bars.
     pub progress: bool,
+    /// LeRobot's dataset home (`$HF_LEROBOT_HOME`, else `$HF_HOME/lerobot`): datasets there
+    /// are `<home>/<org>/<name>/` (what `lerobot` downloads and records into).
+    pub lerobot_home: PathBuf,
 }
 
 fn env_nonempty(key: &str) -> Option<String> {
@@ -172,8 +191,8 @@ fn env_truthy(key: &str) -> bool {
 }
 
 impl HubOptions {
-    /// Read `HF_HUB_CACHE`, `HF_HOME`, `HF_HUB_OFFLINE`, `HF_TOKEN`, `HF_TOKEN_PATH` and
-    /// `HF_ENDPOINT`.
+    /// Read `HF_HUB_CACHE`, `HF_HOME`, `HF_HUB_OFFLINE`, `HF_TOKEN`, `HF_TOKEN_PATH`,
+    /// `HF_ENDPOINT` and `HF_LEROBOT_HOME`.
     pub fn from_env() -> Self {
         let hf_home = env_nonempty("HF_HOME")
             .map(PathBuf::from)
@@ -197,8 +216,12 @@ impl HubOptions {
                     .map(|t| t.trim().to_string())
                     .filter(|t| !t.is_empty())
             });
+        let lerobot_home = env_nonempty("HF_LEROBOT_HOME")
+            .map(PathBuf::from)
+            .unwrap_or_else(|| hf_home.join("lerobot"));
         Self {
             cache_dir,
+            lerobot_home,
             offline: env_truthy("HF_HUB_OFFLINE"),
             token,
             endpoint: env_nonempty("HF_ENDPOINT"),
@@ -418,6 +441,336 @@ fn resolve_online(
     })
 }
 
+/// Whether `s` has the shape of a Hugging Face repo id `org/name[@revision]` (not a check that
+/// the repo exists). Paths starting with `/`, `./`, `../` or `~` never are.
+pub fn looks_like_repo_id(s: &str) -> bool {
+    parse_repo_id(s).is_ok()
+}
+
+/// What kind of hub repo a snapshot is taken of.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum RepoKind {
+    /// A model repo (`models--org--name` in the cache): checkpoints, VAEs, exported policies.
+    Model,
+    /// A dataset repo (`datasets--org--name`): LeRobot datasets.
+    Dataset,
+}
+
+impl RepoKind {
+    fn repo_type(self) -> RepoType {
+        match self {
+            Self::Model => RepoType::Model,
+            Self::Dataset => RepoType::Dataset,
+        }
+    }
+
+    fn cache_prefix(self) -> &'static str {
+        match self {
+            Self::Model => "models",
+            Self::Dataset => "datasets",
+        }
+    }
+}
+
+/// Split `arg` into `(repo, revision)`; an explicit `revision` (`--revision`) wins over `@rev`
+/// only when they agree or `@rev` is absent.
+fn repo_and_revision(arg: &str, revision: Option<&str>) -> Result<(String, String, bool), String> {
+    let (repo, rev) = parse_repo_id(arg)?;
+    let explicit_at = arg.contains('@');
+    match revision {
+        Some(r) if explicit_at && r != rev => Err(format!(
+            "revision {rev:?} after '@' disagrees with --revision {r:?}; give one of them"
+        )),
+        Some(r) => Ok((repo, r.to_string(), true)),
+        None => Ok((repo, rev, explicit_at)),
+    }
+}
+
+/// The snapshot directory of `repo` at `revision` in the hub cache, if there is one: the commit
+/// in `refs/<revision>` (a branch or tag), or `revision` itself when it is a cached commit.
+pub fn cached_snapshot(
+    cache_dir: &Path,
+    kind: RepoKind,
+    repo: &str,
+    revision: &str,
+) -> Option<PathBuf> {
+    let folder = cache_dir.join(format!(
+        "{}--{}",
+        kind.cache_prefix(),
+        repo.replace('/', "--")
+    ));
+    let commit = std::fs::read_to_string(folder.join("refs").join(revision))
+        .ok()
+        .map(|c| c.trim().to_string())
+        .unwrap_or_else(|| revision.to_string());
+    let snap = folder.join("snapshots").join(commit);
+    snap.is_dir().then_some(snap)
+}
+
+/// Every file of a hub repo at `revision`, downloaded into (or found in) the cache; returns the
+/// snapshot directory. Needs the network (the file list comes from the hub's API).
+fn download_snapshot(
+    kind: RepoKind,
+    repo: &str,
+    revision: &str,
+    opts: &HubOptions,
+) -> Result<PathBuf, HubError> {
+    let err = |file: &str, msg: String| HubError::Download {
+        repo: repo.into(),
+        revision: revision.into(),
+        file: file.into(),
+        status: status_of(&msg),
+        msg,
+    };
+    let mut builder = ApiBuilder::from_cache(Cache::new(opts.cache_dir.clone()))
+        .with_token(opts.token.clone())
+        .with_progress(opts.progress);
+    if let Some(e) = &opts.endpoint {
+        builder = builder.with_endpoint(e.clone());
+    }
+    let api = builder
+        .build()
+        .map_err(|e| err("(file list)", e.to_string()))?;
+    let api_repo = api.repo(Repo::with_revision(
+        repo.to_string(),
+        kind.repo_type(),
+        revision.to_string(),
+    ));
+    let info = api_repo
+        .info()
+        .map_err(|e| err("(file list)", e.to_string()))?;
+    let mut snapshot = None;
+    for s in &info.siblings {
+        let p = api_repo
+            .get(&s.rfilename)
+            .map_err(|e| err(&s.rfilename, e.to_string()))?;
+        if snapshot.is_none() {
+            // <snapshot>/<rfilename>: strip the file's own components
+            let mut d = p.clone();
+            for _ in Path::new(&s.rfilename).components() {
+                d.pop();
+            }
+            snapshot = Some(d);
+        }
+    }
+    snapshot.ok_or_else(|| HubError::NotFoundIn {
+        what: "repo".into(),
+        arg: format!("{repo}@{revision}"),
+        tried: vec![format!(
+            "the hub ({})",
+            opts.endpoint.as_deref().unwrap_or("https://huggingface.co")
+        )],
+        hint: "the repo has no files".into(),
+    })
+}
+
+/// A local directory, or the snapshot of a hub repo (`org/name[@revision]`): an existing
+/// directory wins; then the hub cache (`<kind>s--org--name/snapshots/<commit>`), where a
+/// snapshot must hold every file of `marker`; then, unless `HF_HUB_OFFLINE`, a download of the
+/// whole repo. `what` names the flag or key in errors.
+pub fn resolve_repo_dir(
+    what: &str,
+    arg: &str,
+    revision: Option<&str>,
+    kind: RepoKind,
+    marker: &[&str],
+    opts: &HubOptions,
+) -> Result<PathBuf, HubError> {
+    let path = Path::new(arg);
+    if path.is_dir() {
+        return Ok(path.to_path_buf());
+    }
+    let (repo, rev, _) = repo_and_revision(arg, revision).map_err(|why| HubError::NotFound {
+        arg: arg.into(),
+        why,
+    })?;
+    let has_marker = |d: &Path| marker.iter().all(|m| d.join(m).is_file());
+    let mut tried = vec![format!("a local directory {arg:?}")];
+    match cached_snapshot(&opts.cache_dir, kind, &repo, &rev) {
+        Some(s) if has_marker(&s) => return Ok(s),
+        Some(s) => tried.push(format!("{} (lacks {})", s.display(), marker.join(" + "))),
+        None => tried.push(format!(
+            "the hub cache {} ({}--{} revision {rev})",
+            opts.cache_dir.display(),
+            kind.cache_prefix(),
+            repo.replace('/', "--")
+        )),
+    }
+    if opts.offline {
+        return Err(HubError::NotFoundIn {
+            what: what.into(),
+            arg: arg.into(),
+            tried,
+            hint: "HF_HUB_OFFLINE is set: unset it to download, fill the cache (e.g. \
+                   `huggingface-cli download`), or pass a local directory"
+                .into(),
+        });
+    }
+    let snap = download_snapshot(kind, &repo, &rev, opts)?;
+    if !has_marker(&snap) {
+        tried.push(format!("the hub: {}", snap.display()));
+        return Err(HubError::NotFoundIn {
+            what: what.into(),
+            arg: arg.into(),
+            tried,
+            hint: format!("the repo has no {}; check the id", marker.join(" + ")),
+        });
+    }
+    Ok(snap)
+}
+
+/// A LeRobot dataset root for `--dataset` / `data.dataset`: an existing directory as given;
+/// else a repo id `org/name[@revision]` (or `--revision`) found in LeRobot's home
+/// `$HF_LEROBOT_HOME/org/name` (only without an explicit revision: that copy has no revision
+/// of record), then in the hub cache's `datasets--org--name` snapshot, then (unless
+/// `HF_HUB_OFFLINE`) downloaded. A dataset root holds `meta/info.json`.
+pub fn resolve_dataset(
+    what: &str,
+    arg: &str,
+    revision: Option<&str>,
+    opts: &HubOptions,
+) -> Result<PathBuf, HubError> {
+    let path = Path::new(arg);
+    if path.is_dir() {
+        return Ok(path.to_path_buf());
+    }
+    let (repo, _, explicit_rev) =
+        repo_and_revision(arg, revision).map_err(|why| HubError::NotFound {
+            arg: arg.into(),
+            why: format!(
+                "{why}; a dataset is a LeRobot dataset root (the directory holding \
+                 meta/info.json) or a repo id such as lerobot/libero_10"
+            ),
+        })?;
+    let home = opts.lerobot_home.join(&repo);
+    if !explicit_rev && home.join("meta/info.json").is_file() {
+        return Ok(home);
+    }
+    resolve_repo_dir(
+        what,
+        arg,
+        revision,
+        RepoKind::Dataset,
+        &["meta/info.json"],
+        opts,
+    )
+    .map_err(|e| match e {
+        HubError::NotFoundIn {
+            what,
+            arg,
+            mut tried,
+            hint,
+        } => {
+            tried.insert(
+                1,
+                if explicit_rev {
+                    format!(
+                        "LeRobot's home {} (skipped: a revision was given)",
+                        home.display()
+                    )
+                } else {
+                    format!("LeRobot's home {}", home.display())
+                },
+            );
+            HubError::NotFoundIn {
+                what,
+                arg,
+                tried,
+                hint,
+            }
+        }
+        o => o,
+    })
+}
+
+/// One weights file for `model.checkpoint`, `model.vae`, `--vae`: an existing file as given;
+/// else `org/name[@revision]` (the first of `names` the repo has) or
+/// `org/name[@revision]:path/in/repo` (that file), from the hub cache or downloaded.
+pub fn resolve_weights_file(
+    what: &str,
+    arg: &str,
+    names: &[&str],
+    opts: &HubOptions,
+) -> Result<PathBuf, HubError> {
+    let path = Path::new(arg);
+    if path.is_file() {
+        return Ok(path.to_path_buf());
+    }
+    let (id, file) = match arg.split_once(':') {
+        Some((id, f)) if !f.is_empty() => (id, Some(f)),
+        _ => (arg, None),
+    };
+    if !looks_like_repo_id(id) {
+        return Err(HubError::NotFound {
+            arg: arg.into(),
+            why: format!(
+                "{what}: no such file, and not a Hugging Face repo id (org/name[@revision] or \
+                 org/name[@revision]:file)"
+            ),
+        });
+    }
+    let candidates: Vec<&str> = match file {
+        Some(f) => vec![f],
+        None => names.to_vec(),
+    };
+    for name in &candidates {
+        let files = resolve_model_files_with(id, &[], &[name], opts)?;
+        if let Some(p) = files.get(name) {
+            return Ok(p.to_path_buf());
+        }
+    }
+    Err(HubError::NotFoundIn {
+        what: what.into(),
+        arg: arg.into(),
+        tried: vec![
+            format!("a local file {arg:?}"),
+            format!(
+                "{} in {id} ({})",
+                candidates.join(" / "),
+                if opts.offline {
+                    format!(
+                        "the hub cache {}, HF_HUB_OFFLINE set",
+                        opts.cache_dir.display()
+                    )
+                } else {
+                    "the hub cache and the hub".to_string()
+                }
+            ),
+        ],
+        hint: "name the file with org/name:path/in/repo, set HF_TOKEN for a gated repo (and \
+               accept its licence on huggingface.co), or pass a local file"
+            .into(),
+    })
+}
+
+/// Lexically join `rel` onto `base` and drop `.` / `..` components (`configs/../runs` →
+/// `runs`), so paths resolved against a config's directory print as the user thinks of them.
+/// An absolute `rel` is returned as is.
+pub fn join_clean(base: &Path, rel: &Path) -> PathBuf {
+    use std::path::Component;
+    if rel.is_absolute() {
+        return rel.to_path_buf();
+    }
+    let mut out = PathBuf::new();
+    for c in base.join(rel).components() {
+        match c {
+            Component::CurDir => {}
+            Component::ParentDir => {
+                let last = out.components().next_back();
+                match last {
+                    Some(Component::Normal(_)) => {
+                        out.pop();
+                    }
+                    Some(Component::RootDir) | Some(Component::Prefix(_)) => {}
+                    _ => out.push(".."),
+                }
+            }
+            o => out.push(o.as_os_str()),
+        }
+    }
+    out
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -457,5 +810,29 @@ mod tests {
         );
         assert_eq!(status_of("io error"), None);
         assert!(download_hint(Some(401)).contains("HF_TOKEN"));
+    }
+
+    #[test]
+    fn clean_joins() {
+        let j = |b: &str, r: &str| join_clean(Path::new(b), Path::new(r));
+        assert_eq!(j("configs", "../runs/x"), PathBuf::from("runs/x"));
+        assert_eq!(j("", "a/./b"), PathBuf::from("a/b"));
+        assert_eq!(j("/r/configs", "../../../x"), PathBuf::from("/x"));
+        assert_eq!(j("a", "/abs"), PathBuf::from("/abs"));
+        assert_eq!(j("", "../x"), PathBuf::from("../x"));
+        assert_eq!(j("c", "../../x"), PathBuf::from("../x"));
+    }
+
+    #[test]
+    fn revisions_agree() {
+        assert_eq!(
+            repo_and_revision("o/n", Some("v2")).unwrap(),
+            ("o/n".into(), "v2".into(), true)
+        );
+        assert_eq!(
+            repo_and_revision("o/n@v2", None).unwrap(),
+            ("o/n".into(), "v2".into(), true)
+        );
+        assert!(repo_and_revision("o/n@v1", Some("v2")).is_err());
     }
 }

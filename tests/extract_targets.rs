@@ -33,6 +33,7 @@ fn teacher() -> String {
 fn args(dataset: &Path, out: &Path) -> ExtractTargetsArgs {
     ExtractTargetsArgs {
         dataset: dataset.to_path_buf(),
+        revision: None,
         teacher: teacher(),
         cameras: vec![],
         out: out.to_path_buf(),

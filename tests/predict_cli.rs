@@ -103,6 +103,8 @@ fn pipeline_extract_finetune_export_predict() {
         &[
             "--checkpoint",
             ex.to_str().unwrap(),
+            "--dataset",
+            "tests/fixtures/datasets/mw-v30-image",
             "--episode",
             "1",
             "--frame",
@@ -189,6 +191,7 @@ fn pipeline_extract_finetune_export_predict() {
     let o = bin()
         .args(["predict", "--checkpoint"])
         .arg(&ex)
+        .args(["--dataset", "tests/fixtures/datasets/mw-v30-image"])
         .args(["--episode", "1", "--frame", "100000"])
         .output()
         .unwrap();
@@ -243,7 +246,12 @@ fn pipeline_extract_finetune_export_predict() {
     let bk = candle_core::safetensors::load(bex.join("model.safetensors"), &Device::Cpu).unwrap();
     assert!(!bk.keys().any(|k| k.starts_with("robust_wam.")));
     let bp = predict_json(
-        &["--checkpoint", bex.to_str().unwrap()],
+        &[
+            "--checkpoint",
+            bex.to_str().unwrap(),
+            "--dataset",
+            "tests/fixtures/datasets/mw-v30-image",
+        ],
         &tmp.path().join("b.json"),
     );
     assert_eq!(bp["num_queries"], 0);

@@ -213,7 +213,7 @@ fn serve_the_base_model_of_a_config() {
     assert!(
         meta["checkpoint"]
             .as_str()
-            .is_some_and(|c| c.contains("robust_tiny.yaml")),
+            .is_some_and(|c| c.contains("robust_tiny.yaml") && !c.contains('/')),
         "{:?}",
         meta["checkpoint"]
     );

@@ -24,11 +24,12 @@ fn fake_hf_home() -> tempfile::TempDir {
 
 fn offline(cache: PathBuf) -> HubOptions {
     HubOptions {
-        cache_dir: cache,
+        cache_dir: cache.clone(),
         offline: true,
         token: None,
         endpoint: None,
         progress: false,
+        lerobot_home: cache.join("no-lerobot-home"),
     }
 }
 

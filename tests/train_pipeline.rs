@@ -136,6 +136,7 @@ fn strided_targets_train_on_the_windows_that_have_them() {
     let tg = tmp.path().join("targets");
     run(ExtractTargetsArgs {
         dataset: root().join("tests/fixtures/datasets/mw-v30-image"),
+        revision: None,
         teacher: root()
             .join("tests/fixtures/dinov3/tiny_a")
             .display()

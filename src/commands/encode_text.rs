@@ -13,7 +13,6 @@ use std::time::Instant;
 use anyhow::{bail, Context, Result};
 use candle_core::{DType, Device, IndexOp};
 
-use crate::data::LeRobotDataset;
 use crate::hub::resolve_model_files;
 use crate::text::tokenizer::TOKENIZER_PLACES;
 use crate::text::weights::WAN_FILE_NAMES;
@@ -49,8 +48,9 @@ pub enum CacheFormat {
 /// Arguments of `robust-wam encode-text`.
 #[derive(Debug, clap::Args)]
 pub struct EncodeTextArgs {
-    /// LeRobot dataset root whose task strings to embed (meta/tasks.jsonl for v2.1,
-    /// meta/tasks.parquet for v3.0); repeatable.
+    /// LeRobot dataset whose task strings to embed (meta/tasks.jsonl for v2.1,
+    /// meta/tasks.parquet for v3.0): its root, or a Hugging Face dataset id
+    /// `org/name[@revision]`; repeatable.
     #[arg(long, required_unless_present = "prompt")]
     pub dataset: Vec<PathBuf>,
     /// A task instruction to embed (stripped, then put into FastWAM's template, like the
@@ -113,8 +113,7 @@ pub struct EncodeTextSummary {
 
 /// The task strings of a LeRobot dataset (v2.1 or v3.0), by task index.
 fn dataset_tasks(root: &Path) -> Result<Vec<String>> {
-    let ds = LeRobotDataset::open(root)
-        .with_context(|| format!("reading the LeRobot dataset {}", root.display()))?;
+    let (ds, _) = crate::commands::open_dataset("--dataset", root, None)?;
     if ds.tasks().is_empty() {
         bail!(
             "{}: no task strings (meta/tasks.jsonl for LeRobot v2.1, meta/tasks.parquet for \
@@ -157,13 +156,12 @@ fn offline_note() -> String {
 /// through [`crate::hub`] (cache or download): Wan's `models_t5_umt5-xxl-enc-bf16.{safetensors,
 /// pth}`, else a transformers `model.safetensors` (or its index and shards) with `config.json`;
 /// the snapshot folder holding them is returned, so the weights are read as from a local folder.
-fn resolve_encoder(spec: &str, need_tokenizer: bool) -> Result<(PathBuf, Option<PathBuf>)> {
+pub fn resolve_encoder(spec: &str, need_tokenizer: bool) -> Result<(PathBuf, Option<PathBuf>)> {
     let p = PathBuf::from(spec);
     if p.exists() {
         return Ok((p, None));
     }
-    let looks_like_repo = spec.split('/').count() == 2 && !spec.starts_with('.');
-    if !looks_like_repo {
+    if !crate::hub::looks_like_repo_id(spec) {
         bail!("--text-encoder {spec:?}: no such file or folder, and not a Hugging Face repo id (org/name)")
     }
     let weights = match first_hub_file(spec, &WAN_FILE_NAMES)? {

@@ -17,7 +17,8 @@ use candle_core::{Device, Tensor};
 use clap::Args;
 
 use crate::policy::{
-    read_model_config, seeded_noise, Policy, MODEL_CONFIG, MODEL_WEIGHTS, POLICY_JSON, ROBUST_JSON,
+    read_model_config, seeded_noise, Policy, PolicyOptions, PolicySpec, TextSpec, MODEL_CONFIG,
+    MODEL_WEIGHTS, POLICY_JSON, ROBUST_JSON,
 };
 use crate::robust::{RobustParams, KEY_HEAD_BIAS, KEY_HEAD_WEIGHT, KEY_QUERIES};
 use crate::train::config::FinetuneConfig;
@@ -28,7 +29,8 @@ use crate::wam::WorldActionModel;
 /// Arguments of `robust-wam export`.
 #[derive(Debug, Args)]
 pub struct ExportArgs {
-    /// A checkpoint directory (`RUN/checkpoints/last` or `RUN/checkpoints/000100`).
+    /// A checkpoint directory (`RUN/checkpoints/last` or `RUN/checkpoints/000100`), or a run
+    /// directory (its `checkpoints/last`).
     #[arg(long)]
     pub checkpoint: PathBuf,
     /// Output directory (created; must not hold an export already).
@@ -43,6 +45,319 @@ pub struct ExportArgs {
     /// it is the whole model.
     #[arg(long)]
     pub reference_pt: bool,
+    /// Reference the VAE by this Hugging Face id (`org/name[@rev][:file]`, e.g.
+    /// `Wan-AI/Wan2.2-TI2V-5B`) instead of copying the run's VAE file into the export.
+    #[arg(long, value_name = "ID")]
+    pub vae_id: Option<String>,
+    /// Upload the export to this Hugging Face model repo. Not supported by this build (the
+    /// hf-hub crate has no upload): refused before anything is written, with the
+    /// `huggingface-cli upload` command that does it.
+    #[arg(long, value_name = "ORG/NAME")]
+    pub push_to_hub: Option<String>,
+}
+
+/// The VAE file's name inside an export (`vae.safetensors` or `vae.pth`, after the original).
+fn vae_name(src: &Path) -> String {
+    let ext = src
+        .extension()
+        .and_then(|e| e.to_str())
+        .unwrap_or("safetensors");
+    format!("vae.{ext}")
+}
+
+/// The run's `policy.json` made self-contained in the export directory `dir`: the VAE copied
+/// in (or referenced by `vae_id` / the run's hub id), the umT5 embeddings of the dataset's
+/// tasks copied into `text_embeds/`, the dataset named by its hub id or directory name only.
+fn portable_spec(
+    mut spec: PolicySpec,
+    run_root: &Path,
+    dir: &Path,
+    vae_id: Option<&str>,
+) -> anyhow::Result<PolicySpec> {
+    use crate::commands::finetune::is_hub_id;
+    match vae_id {
+        Some(id) => {
+            let base = id.split_once(':').map_or(id, |(b, _)| b);
+            if !crate::hub::looks_like_repo_id(base) {
+                bail!("--vae-id {id}: not a Hugging Face id (org/name[@rev][:file])");
+            }
+            spec.vae = PathBuf::from(id);
+        }
+        None if is_hub_id(&spec.vae) => {}
+        None => {
+            let src = run_root.join(&spec.vae); // absolute in a run's policy.json
+            let name = vae_name(&src);
+            std::fs::copy(&src, dir.join(&name)).with_context(|| {
+                format!(
+                    "copying the VAE {} into the export (or pass --vae-id ORG/NAME to                      reference it by its hub id)",
+                    src.display()
+                )
+            })?;
+            spec.vae = PathBuf::from(name);
+        }
+    }
+    if let TextSpec::Umt5Cache {
+        dir: cache,
+        context_len,
+        enc_id,
+    } = &mut spec.text
+    {
+        let src = run_root.join(&*cache);
+        let dst = dir.join(TEXT_DIR);
+        std::fs::create_dir_all(&dst).with_context(|| dst.display().to_string())?;
+        let tasks = crate::commands::open_dataset("the run's dataset", &spec.dataset, None)
+            .map(|(ds, _)| ds.tasks().to_vec());
+        let mut files: Vec<PathBuf> = vec![];
+        match tasks {
+            Ok(tasks) => {
+                for t in &tasks {
+                    let prompt = crate::text::fastwam_prompt(t)?;
+                    let (pt, st) = crate::text::cache_paths(&src, &prompt, *context_len, enc_id);
+                    let f = [pt, st].into_iter().find(|f| f.is_file()).with_context(|| {
+                        format!(
+                            "the text-embedding cache {} has no embedding of the task {t:?}; run                              `robust-wam encode-text --dataset DATASET --out {}`",
+                            src.display(),
+                            src.display()
+                        )
+                    })?;
+                    files.push(f);
+                }
+            }
+            Err(_) => {
+                // the dataset is not here: every embedding of this length and encoder
+                let tag = format!(".t5_len{context_len}.{enc_id}.");
+                for e in std::fs::read_dir(&src).with_context(|| src.display().to_string())? {
+                    let p = e?.path();
+                    if p.file_name()
+                        .is_some_and(|n| n.to_string_lossy().contains(&tag))
+                    {
+                        files.push(p);
+                    }
+                }
+            }
+        }
+        files.sort();
+        files.dedup();
+        for f in &files {
+            let to = dst.join(f.file_name().expect("a file name"));
+            std::fs::copy(f, &to).with_context(|| format!("copying {}", f.display()))?;
+        }
+        *cache = PathBuf::from(TEXT_DIR);
+    }
+    if !is_hub_id(&spec.dataset) {
+        spec.dataset = spec
+            .dataset
+            .file_name()
+            .map(PathBuf::from)
+            .unwrap_or_default();
+    }
+    Ok(spec)
+}
+
+/// The export's sub-directory holding the umT5 embeddings of its dataset's tasks.
+pub const TEXT_DIR: &str = "text_embeds";
+
+/// Files 0644 and directories 0755 (an export is shared: readable by everyone, no private
+/// modes from a temporary file).
+fn share_modes(dir: &Path) -> anyhow::Result<()> {
+    #[cfg(unix)]
+    {
+        use std::os::unix::fs::PermissionsExt;
+        std::fs::set_permissions(dir, std::fs::Permissions::from_mode(0o755))?;
+        for e in std::fs::read_dir(dir)? {
+            let p = e?.path();
+            if p.is_dir() {
+                share_modes(&p)?;
+            } else {
+                std::fs::set_permissions(&p, std::fs::Permissions::from_mode(0o644))?;
+            }
+        }
+    }
+    #[cfg(not(unix))]
+    let _ = dir;
+    Ok(())
+}
+
+/// The last `metrics.jsonl` line of each kind (training lines have no `kind`; eval lines
+/// `"kind": "eval"`), as `(kind, numeric fields)`.
+fn final_metrics(run_root: &Path) -> Vec<(String, Vec<(String, f64)>)> {
+    let text = std::fs::read_to_string(run_root.join("metrics.jsonl")).unwrap_or_default();
+    let mut last: BTreeMap<String, serde_json::Value> = BTreeMap::new();
+    for l in text.lines() {
+        if let Ok(v) = serde_json::from_str::<serde_json::Value>(l) {
+            let kind = v["kind"].as_str().unwrap_or("train").to_string();
+            last.insert(kind, v);
+        }
+    }
+    last.into_iter()
+        .map(|(k, v)| {
+            let nums = v
+                .as_object()
+                .map(|o| {
+                    o.iter()
+                        .filter_map(|(n, x)| x.as_f64().map(|f| (n.clone(), f)))
+                        .collect()
+                })
+                .unwrap_or_default();
+            (k, nums)
+        })
+        .collect()
+}
+
+/// `config.json` (machine-readable summary, the hub's convention) and `README.md` (the model
+/// card: recipe, K, λ_align, dataset, steps, final metrics, how to use it).
+fn model_card(
+    cfg: &FinetuneConfig,
+    spec: &PolicySpec,
+    mcfg: &FastWamConfig,
+    k: usize,
+    step: u64,
+    run_root: &Path,
+) -> (serde_json::Value, String) {
+    let r = &cfg.robust;
+    let base = cfg.model.checkpoint.as_ref().map(|p| {
+        if crate::commands::finetune::is_hub_id(p) {
+            p.display().to_string()
+        } else {
+            p.file_name()
+                .map_or_else(String::new, |n| n.to_string_lossy().into_owned())
+        }
+    });
+    let dataset = spec.dataset.display().to_string();
+    let metrics = final_metrics(run_root);
+    let config = serde_json::json!({
+        "library_name": "robust-wam",
+        "robust_wam_version": crate::commands::VERSION,
+        "family": cfg.model.family,
+        "name": cfg.name,
+        "num_queries": k,
+        "lambda_align": r.effective_lambda(),
+        "ablation": r.ablation,
+        "t_f": r.t_f,
+        "frame_stride": r.frame_stride,
+        "cameras": spec.video_cameras,
+        "image_size": spec.image_size,
+        "action_horizon": mcfg.action_horizon,
+        "action_dim": spec.action_stats.dim(),
+        "proprio_dim": spec.state_stats.dim(),
+        "dtype": cfg.model.dtype,
+        "dataset": dataset,
+        "base_checkpoint": base,
+        "steps": step,
+        "final_metrics": metrics.iter().map(|(k, v)| (k.clone(), v.iter().cloned().collect::<BTreeMap<_, _>>())).collect::<BTreeMap<_, _>>(),
+    });
+    let mut md = String::from(
+        "---
+library_name: robust-wam
+tags:
+- robotics
+- world-action-model
+- robust-wam
+",
+    );
+    md += &format!(
+        "- {}
+",
+        cfg.model.family
+    );
+    if crate::hub::looks_like_repo_id(&dataset) {
+        md += &format!(
+            "datasets:
+- {dataset}
+"
+        );
+    }
+    if let Some(b) = base.as_ref().filter(|b| crate::hub::looks_like_repo_id(b)) {
+        md += &format!(
+            "base_model: {b}
+"
+        );
+    }
+    md += "---
+
+";
+    md += &format!(
+        "# {}
+
+A {} World-Action Model post-trained with Robust-WAM (learnable query tokens in          the action stream aligned to frozen DINOv3 CLS targets of future frames), exported by          robust-wam {}.
+
+## Recipe
+
+| | |
+|---|---|
+",
+        cfg.name,
+        cfg.model.family,
+        crate::commands::VERSION
+    );
+    let rows: Vec<(&str, String)> = vec![
+        (
+            "ablation",
+            serde_json::to_value(r.ablation)
+                .ok()
+                .and_then(|v| v.as_str().map(String::from))
+                .unwrap_or_default(),
+        ),
+        (
+            "K (query tokens)",
+            format!("{k} = T_f {} × C {}", r.t_f, r.num_cameras()),
+        ),
+        ("λ_align", format!("{}", r.effective_lambda())),
+        ("Δ (frame stride)", r.frame_stride.to_string()),
+        ("action horizon L", mcfg.action_horizon.to_string()),
+        (
+            "base checkpoint",
+            base.clone().unwrap_or_else(|| "random init".into()),
+        ),
+        ("dataset", dataset.clone()),
+        ("cameras", spec.video_cameras.join(", ")),
+        (
+            "image size",
+            format!("{} × {}", spec.image_size[0], spec.image_size[1]),
+        ),
+        ("steps", format!("{step} of {}", cfg.train.steps)),
+        (
+            "batch",
+            format!(
+                "{} × {} accumulation",
+                cfg.train.batch_size, cfg.train.grad_accum
+            ),
+        ),
+        ("learning rate", format!("{}", cfg.optim.lr)),
+        ("dtype", cfg.model.dtype.clone()),
+    ];
+    for (a, b) in rows {
+        md += &format!(
+            "| {a} | {b} |
+"
+        );
+    }
+    md += "
+## Final metrics
+
+";
+    if metrics.is_empty() {
+        md += "The run logged no metrics.
+";
+    }
+    for (kind, nums) in &metrics {
+        md += &format!("- {kind}: ");
+        let v: Vec<String> = nums.iter().map(|(n, x)| format!("{n} = {x:.6}")).collect();
+        md += &v.join(", ");
+        md += "
+";
+    }
+    md += "
+## Use
+
+```
+robust-wam predict --checkpoint THIS_DIR_OR_REPO_ID --dataset DATASET --episode 0 --frame 0
+robust-wam serve --checkpoint THIS_DIR_OR_REPO_ID --port 8000
+```
+
+The directory is self-contained: `model.safetensors` (the WAM + query tokens), `model_config.yaml`, `policy.json` (cameras, normalisation statistics, text source, VAE), `robust_wam.json` (query placement), the VAE (or its hub id in policy.json) and the task embeddings it needs (`text_embeds/`, when trained on umT5 embeddings).
+";
+    (config, md)
 }
 
 fn bytes(t: &BTreeMap<String, Tensor>) -> usize {
@@ -53,8 +368,24 @@ fn bytes(t: &BTreeMap<String, Tensor>) -> usize {
 
 /// Run the command.
 pub fn run(args: ExportArgs) -> anyhow::Result<()> {
-    let ck = args
-        .checkpoint
+    if let Some(id) = &args.push_to_hub {
+        bail!(
+            "--push-to-hub {id}: uploading is not supported by this build (the hf-hub crate it \
+             uses downloads only); nothing was written. Export without --push-to-hub, then \
+             upload the directory with the Hugging Face CLI: `huggingface-cli upload {id} {} .` \
+             (it takes the token from HF_TOKEN or `huggingface-cli login`)",
+            args.out.display()
+        );
+    }
+    // a run directory stands for its last checkpoint
+    let given = if !args.checkpoint.join(MODEL_WEIGHTS).exists()
+        && args.checkpoint.join("checkpoints/last").is_dir()
+    {
+        args.checkpoint.join("checkpoints/last")
+    } else {
+        args.checkpoint.clone()
+    };
+    let ck = given
         .canonicalize()
         .with_context(|| format!("--checkpoint {}", args.checkpoint.display()))?;
     let cfg_path = args.config.clone().unwrap_or_else(|| {
@@ -123,9 +454,16 @@ pub fn run(args: ExportArgs) -> anyhow::Result<()> {
     // --out at the end: a failure or a kill never leaves a complete-looking export
     let staging = Staging::new(&args.out)?;
     let dir = staging.dir.clone();
-    for (src, name) in [(&run_policy, POLICY_JSON), (&run_mcfg, MODEL_CONFIG)] {
-        let bytes = std::fs::read(src).with_context(|| format!("{}", src.display()))?;
-        let dst = dir.join(name);
+    let spec = portable_spec(
+        PolicySpec::read(&run_policy)?,
+        &run_root,
+        &dir,
+        args.vae_id.as_deref(),
+    )?;
+    spec.write(&dir.join(POLICY_JSON))?;
+    {
+        let bytes = std::fs::read(&run_mcfg).with_context(|| run_mcfg.display().to_string())?;
+        let dst = dir.join(MODEL_CONFIG);
         crate::util::atomic_write(&dst, &bytes).with_context(|| dst.display().to_string())?;
     }
     let out_model = dir.join(MODEL_WEIGHTS);
@@ -190,6 +528,20 @@ pub fn run(args: ExportArgs) -> anyhow::Result<()> {
             args.out.join("fastwam.pt").display()
         );
     }
+    let step = crate::train::run::read_state(&ck).map_or(0, |s| s.step);
+    let k = kept.get(KEY_QUERIES).map_or(0, |q| q.dims()[0]);
+    let (card_json, card_md) = model_card(&cfg, &spec, &mcfg, k, step, &run_root);
+    for (name, bytes) in [
+        (
+            "config.json",
+            serde_json::to_string_pretty(&card_json)?.into_bytes(),
+        ),
+        ("README.md", card_md.into_bytes()),
+    ] {
+        let p = dir.join(name);
+        crate::util::atomic_write(&p, &bytes).with_context(|| p.display().to_string())?;
+    }
+    share_modes(&dir)?;
     staging.commit()?;
     for k in dropped.keys() {
         println!("dropped {k} {:?}", dropped[k].dims());
@@ -321,4 +673,73 @@ fn verify_actions(
         );
     }
     Ok(max)
+}
+
+/// A training checkpoint (`RUN/checkpoints/last`, `RUN/checkpoints/000100`) as a policy, exported
+/// in memory: what `export` would write, loaded as `Policy::load` loads an export (the WAM
+/// tensors in their dtype, the queries placed by the run's config, the alignment head dropped),
+/// with the run's `policy.json` and `model_config.yaml`. Nothing is written.
+pub fn policy_from_checkpoint(
+    ck: &Path,
+    device: &Device,
+    opts: &PolicyOptions,
+) -> anyhow::Result<Policy> {
+    let run_root = ck
+        .parent()
+        .and_then(Path::parent)
+        .with_context(|| format!("{}: not inside RUN/checkpoints/", ck.display()))?;
+    let cfg_path = run_root.join("config.yaml");
+    let cfg = FinetuneConfig::load(&cfg_path, &[])
+        .with_context(|| format!("the run's config {}", cfg_path.display()))?;
+    let (pp, mp) = (run_root.join(POLICY_JSON), run_root.join(MODEL_CONFIG));
+    for f in [&pp, &mp] {
+        if !f.is_file() {
+            bail!(
+                "{} is missing: the run predates policy export (finetune writes it at start); \
+                 resume the run once with `finetune --resume` to write it",
+                f.display()
+            );
+        }
+    }
+    let spec = PolicySpec::read(&pp)?;
+    let mcfg = read_model_config(&mp)?;
+    let wp = ck.join(MODEL_WEIGHTS);
+    let mut tensors: HashMap<String, Tensor> =
+        candle_core::safetensors::load(&wp, device).with_context(|| wp.display().to_string())?;
+    let bad = crate::util::non_finite_names(tensors.iter().map(|(k, t)| (k.as_str(), t)))?;
+    if !bad.is_empty() {
+        bail!(
+            "{}: {} hold NaN or infinite values: the run diverged before this checkpoint; use an \
+             earlier checkpoint",
+            wp.display(),
+            crate::util::name_some(&bad, tensors.len())
+        );
+    }
+    tensors.remove(KEY_HEAD_WEIGHT);
+    tensors.remove(KEY_HEAD_BIAS);
+    let queries = tensors.remove(KEY_QUERIES);
+    let dtype = crate::policy::weights_dtype(tensors.values());
+    let model = FastWam::from_tensors(&mcfg, tensors, &wp.display().to_string(), device, dtype)?;
+    let extra = match queries {
+        Some(q) => {
+            let positions = cfg.robust.query_positions(mcfg.action_horizon);
+            if positions.len() != q.dims()[0] {
+                bail!(
+                    "{}: {} query tokens, but the run's config {} places {}",
+                    wp.display(),
+                    q.dims()[0],
+                    cfg_path.display(),
+                    positions.len()
+                );
+            }
+            Some(crate::wam::ExtraActionTokens {
+                tokens: q.to_dtype(model.dtype())?.unsqueeze(0)?, // [1, K, d]
+                positions,
+            })
+        }
+        None => None,
+    };
+    Ok(Policy::assemble(
+        model, mcfg, extra, spec, run_root, device, opts,
+    )?)
 }

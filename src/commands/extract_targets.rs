@@ -49,9 +49,15 @@ impl ComputeDtype {
 /// Arguments of `robust-wam extract-targets`.
 #[derive(Debug, clap::Args)]
 pub struct ExtractTargetsArgs {
-    /// LeRobot dataset root (codebase v2.1 or v3.0), the directory holding meta/info.json.
+    /// LeRobot dataset (codebase v2.1 or v3.0): its root (the directory holding
+    /// meta/info.json), or a Hugging Face dataset id `org/name[@revision]` (found in
+    /// `$HF_LEROBOT_HOME`, the hub cache, or downloaded; HF_HUB_OFFLINE=1 uses only the local
+    /// copies).
     #[arg(long)]
     pub dataset: PathBuf,
+    /// Revision (branch, tag or commit) of a --dataset hub id.
+    #[arg(long)]
+    pub revision: Option<String>,
     /// Teacher: a local directory (config.json + model.safetensors [+ preprocessor_config.json])
     /// or a Hugging Face repo id (token from HF_TOKEN or the HF token file; HF_HUB_OFFLINE=1
     /// uses only the local cache).
@@ -128,7 +134,8 @@ pub fn run(args: ExtractTargetsArgs) -> Result<ExtractSummary> {
     if args.frame_stride == 0 {
         bail!("--frame-stride must be at least 1");
     }
-    let dataset = LeRobotDataset::open(&args.dataset)?;
+    let (dataset, ds_root) =
+        crate::commands::open_dataset("--dataset", &args.dataset, args.revision.as_deref())?;
     let requested = (!args.cameras.is_empty()).then_some(args.cameras.as_slice());
     let cameras = dataset.resolve_cameras(requested)?;
     if cameras.is_empty() {
@@ -140,7 +147,7 @@ pub fn run(args: ExtractTargetsArgs) -> Result<ExtractSummary> {
     let device = parse_device(&args.device)?;
     let teacher = Teacher::load(&args.teacher, &device, args.dtype.dtype())
         .with_context(|| format!("loading teacher {:?}", args.teacher))?;
-    let root = std::fs::canonicalize(&args.dataset).unwrap_or_else(|_| args.dataset.clone());
+    let root = std::fs::canonicalize(&ds_root).unwrap_or(ds_root);
     let provenance = Provenance {
         teacher: TeacherProvenance {
             id: teacher.id().to_string(),

@@ -9,7 +9,6 @@ use anyhow::Context;
 use candle_core::DType;
 use clap::Args;
 
-use crate::data::LeRobotDataset;
 use crate::policy::{load_vae, PolicySpec, TextSpec, MODEL_CONFIG, POLICY_JSON};
 use crate::robust::RobustParams;
 use crate::targets::Targets;
@@ -104,8 +103,7 @@ pub fn run(args: FinetuneArgs) -> anyhow::Result<()> {
     } else {
         DType::F32
     };
-    let ds = LeRobotDataset::open(&cfg.data.dataset)
-        .with_context(|| format!("data.dataset {}", cfg.data.dataset.display()))?;
+    let (ds, _) = super::open_dataset("data.dataset", &cfg.data.dataset, None)?;
     let targets = if cfg.robust.num_queries() > 0 {
         Some(
             Targets::open(&cfg.data.targets, false)
@@ -146,7 +144,7 @@ pub fn run(args: FinetuneArgs) -> anyhow::Result<()> {
             allow.push("train.device".into());
         }
         let changes = crate::train::compat::check(&saved, &cfg, &allow, &saved_path)
-                .map_err(anyhow::Error::msg)?;
+            .map_err(anyhow::Error::msg)?;
         for c in &changes {
             eprintln!("resume: {} changes from {} to {}", c.key, c.was, c.now);
         }
@@ -178,7 +176,7 @@ pub fn run(args: FinetuneArgs) -> anyhow::Result<()> {
         }
     }
     let model = match &cfg.model.checkpoint {
-        Some(p) => FastWam::load(&mcfg, p, &device, dtype)
+        Some(p) => FastWam::load(&mcfg, &checkpoint_file(p)?, &device, dtype)
             .with_context(|| format!("model.checkpoint {}", p.display()))?,
         None => FastWam::random(&mcfg, cfg.model.init_seed, &device, dtype)?,
     };
@@ -254,7 +252,9 @@ pub fn run(args: FinetuneArgs) -> anyhow::Result<()> {
         .then(|| eval_hook(&mut inner, cfg.train.eval_samples, cfg.train.seed, &model))
         .transpose()?;
     // written once everything is checked: a refused start changes none of them
-    t.run.write_config(&cfg.to_yaml())?;
+    // with absolute paths: the run's config.yaml is read from other directories (export,
+    // resume) and must name the same files
+    t.run.write_config(&absolute_paths(&cfg).to_yaml())?;
     pspec.write(&root.join(POLICY_JSON))?;
     let mp = root.join(MODEL_CONFIG);
     crate::util::atomic_write(&mp, mtext.as_bytes()).with_context(|| mp.display().to_string())?;
@@ -297,13 +297,78 @@ pub fn absolute(path: &Path) -> PathBuf {
     })
 }
 
-/// The run's VAE weights (absolute) and architecture.
+/// The file names a `model.checkpoint` repo id without `:file` is searched for.
+pub const CHECKPOINT_FILE_NAMES: &[&str] = &[
+    "model.safetensors",
+    "fastwam.pt",
+    "model.pt",
+    "pytorch_model.bin",
+];
+
+/// The local file of `model.checkpoint`: a file as given, or a Hugging Face id
+/// `org/name[@rev]` (the first of [`CHECKPOINT_FILE_NAMES`]) / `org/name[@rev]:file`.
+pub fn checkpoint_file(p: &Path) -> anyhow::Result<PathBuf> {
+    Ok(crate::hub::resolve_weights_file(
+        "model.checkpoint",
+        &p.to_string_lossy(),
+        CHECKPOINT_FILE_NAMES,
+        &crate::hub::HubOptions::from_env(),
+    )?)
+}
+
+/// Whether a config value names a hub id rather than a local path (it does not exist and has
+/// the shape `org/name[@rev][:file]`).
+pub fn is_hub_id(p: &Path) -> bool {
+    let s = p.to_string_lossy();
+    let id = s.split_once(':').map_or(s.as_ref(), |(i, _)| i);
+    !p.exists() && crate::hub::looks_like_repo_id(id)
+}
+
+/// `p` absolute unless it is a hub id.
+fn absolute_or_id(p: &Path) -> PathBuf {
+    if is_hub_id(p) {
+        p.to_path_buf()
+    } else {
+        absolute(p)
+    }
+}
+
+/// The config with every local path absolute (hub ids kept), as the run directory saves it.
+pub fn absolute_paths(cfg: &FinetuneConfig) -> FinetuneConfig {
+    let mut c = cfg.clone();
+    c.model.config = absolute(&c.model.config);
+    c.model.checkpoint = c.model.checkpoint.as_deref().map(absolute_or_id);
+    c.model.vae = c.model.vae.as_deref().map(absolute_or_id);
+    c.data.dataset = absolute_or_id(&c.data.dataset);
+    c.data.targets = absolute(&c.data.targets);
+    if let TextSource::Umt5Cache { dir, .. } = &mut c.data.text {
+        *dir = absolute(dir);
+    }
+    c.train.output_dir = absolute(&c.train.output_dir);
+    c
+}
+
+/// The run's VAE weights (absolute, or resolved from a hub id) and architecture.
 pub fn vae_of(cfg: &FinetuneConfig) -> anyhow::Result<(PathBuf, VaeConfig)> {
     let p = cfg
         .model
         .vae
         .as_ref()
         .context("model.vae: the VAE weights are needed to encode frames")?;
+    if is_hub_id(p) {
+        let f = crate::hub::resolve_weights_file(
+            "model.vae",
+            &p.to_string_lossy(),
+            crate::policy::VAE_FILE_NAMES,
+            &crate::hub::HubOptions::from_env(),
+        )?;
+        let c = cfg
+            .model
+            .vae_config
+            .clone()
+            .context("model.vae_config: the VAE architecture is needed")?;
+        return Ok((f, c));
+    }
     let c = cfg
         .model
         .vae_config
@@ -386,8 +451,12 @@ pub fn policy_spec(
         action_stats,
         state_stats,
         text,
-        vae,
+        // a hub id stays an id (portable); a local file is absolute (export copies it)
+        vae: match &cfg.model.vae {
+            Some(v) if is_hub_id(v) => v.clone(),
+            _ => vae,
+        },
         vae_config,
-        dataset: absolute(&cfg.data.dataset),
+        dataset: absolute_or_id(&cfg.data.dataset),
     }
 }

@@ -61,3 +61,83 @@ impl Cli {
         }
     }
 }
+
+/// Open the LeRobot dataset `arg` names for `flag` (`--dataset`, `data.dataset`): a local
+/// dataset root, or a Hugging Face dataset id `org/name[@revision]` found in
+/// `$HF_LEROBOT_HOME`, the hub cache, or downloaded ([`crate::hub::resolve_dataset`]).
+/// Returns the dataset and its local root.
+pub fn open_dataset(
+    flag: &str,
+    arg: &std::path::Path,
+    revision: Option<&str>,
+) -> anyhow::Result<(crate::data::LeRobotDataset, std::path::PathBuf)> {
+    use anyhow::Context;
+    let s = arg.to_string_lossy();
+    let root =
+        crate::hub::resolve_dataset(flag, &s, revision, &crate::hub::HubOptions::from_env())?;
+    let ds = crate::data::LeRobotDataset::open(&root).with_context(|| format!("{flag} {s}"))?;
+    Ok((ds, root))
+}
+
+/// What a `--checkpoint` argument names.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub enum PolicyLocation {
+    /// A directory written by `export` (or its hub snapshot).
+    Export(std::path::PathBuf),
+    /// A training checkpoint (`RUN/checkpoints/last`, `RUN/checkpoints/000100`), exported in
+    /// memory.
+    Training(std::path::PathBuf),
+}
+
+/// Locate what users pass as `--checkpoint`: an export directory, a training checkpoint
+/// directory (`model.safetensors` + `training_state/`), a run directory (its
+/// `checkpoints/last`), or a Hugging Face model id `org/name[@revision]` of an uploaded export.
+/// A local directory always wins over a repo id. Returns the location and a label without host
+/// paths (the repo id, or the directory's last components) for logs and `serve`'s metadata.
+pub fn locate_policy(arg: &str) -> anyhow::Result<(PolicyLocation, String)> {
+    use crate::policy::{MODEL_WEIGHTS, POLICY_JSON};
+    let p = std::path::Path::new(arg);
+    let name = |p: &std::path::Path, n: usize| -> String {
+        let c: Vec<String> = p
+            .components()
+            .rev()
+            .filter(|c| matches!(c, std::path::Component::Normal(_)))
+            .take(n)
+            .map(|c| c.as_os_str().to_string_lossy().into_owned())
+            .collect();
+        c.into_iter().rev().collect::<Vec<_>>().join("/")
+    };
+    if p.is_dir() {
+        if p.join(POLICY_JSON).is_file() && p.join(MODEL_WEIGHTS).is_file() {
+            return Ok((PolicyLocation::Export(p.to_path_buf()), name(p, 1)));
+        }
+        if p.join(MODEL_WEIGHTS).is_file() && p.join("training_state").is_dir() {
+            return Ok((PolicyLocation::Training(p.to_path_buf()), name(p, 3)));
+        }
+        let last = p.join("checkpoints/last");
+        if last.join(MODEL_WEIGHTS).is_file() {
+            return Ok((PolicyLocation::Training(last.clone()), name(&last, 3)));
+        }
+        anyhow::bail!(
+            "--checkpoint {arg}: not a policy: {POLICY_JSON} or {MODEL_WEIGHTS} is missing. Pass \
+             a policy directory (what `robust-wam export` writes), a training checkpoint \
+             (RUN/checkpoints/last: {MODEL_WEIGHTS} + training_state/), a run directory (RUN, \
+             with checkpoints/last) or a Hugging Face repo id of an export (org/name[@rev])"
+        );
+    }
+    if p.exists() {
+        anyhow::bail!(
+            "--checkpoint {arg}: a file; pass the directory (an export, a training checkpoint or \
+             a run directory)"
+        );
+    }
+    let dir = crate::hub::resolve_repo_dir(
+        "--checkpoint",
+        arg,
+        None,
+        crate::hub::RepoKind::Model,
+        &[POLICY_JSON, MODEL_WEIGHTS, crate::policy::MODEL_CONFIG],
+        &crate::hub::HubOptions::from_env(),
+    )?;
+    Ok((PolicyLocation::Export(dir), arg.to_string()))
+}

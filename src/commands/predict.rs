@@ -10,7 +10,7 @@ use std::path::{Path, PathBuf};
 use anyhow::{bail, Context};
 use clap::Args;
 
-use crate::data::LeRobotDataset;
+use super::PolicyLocation;
 use crate::policy::{read_model_config, Policy, PolicyInput, PolicyOptions, PolicyOutput};
 use crate::train::config::FinetuneConfig;
 use crate::train::data::MinMax;
@@ -20,9 +20,12 @@ use crate::wam::fastwam::FastWam;
 /// Where a policy comes from and how it samples: the flags `predict` and `serve` share.
 #[derive(Debug, Args)]
 pub struct PolicyArgs {
-    /// A policy directory written by `robust-wam export`.
+    /// The policy: a directory written by `robust-wam export`, a training checkpoint
+    /// (`RUN/checkpoints/last` or `RUN/checkpoints/000100`, exported in memory), a run directory
+    /// (its `checkpoints/last`), or a Hugging Face repo id of an uploaded export
+    /// (`org/name[@revision]`). A local directory wins over a repo id.
     #[arg(long, conflicts_with = "config", required_unless_present = "config")]
-    pub checkpoint: Option<PathBuf>,
+    pub checkpoint: Option<String>,
     /// Instead of an export: a finetune config whose `model.checkpoint` (base WAM, or seeded
     /// random init when null), VAE, cameras and text source are used; the normalisation
     /// statistics are computed from its dataset.
@@ -35,13 +38,15 @@ pub struct PolicyArgs {
     /// Sampler steps (default: the model config's num_inference_steps).
     #[arg(long)]
     pub steps: Option<usize>,
-    /// VAE weights overriding policy.json's path.
+    /// VAE weights overriding policy.json's: a file, or a Hugging Face id
+    /// `org/name[@rev]` (its Wan2.2_VAE.pth) or `org/name[@rev]:file`.
     #[arg(long)]
-    pub vae: Option<PathBuf>,
-    /// Embed the prompt on the fly with this umT5 encoder (directory with the weights and
-    /// tokenizer.json) instead of the run's text source.
+    pub vae: Option<String>,
+    /// Embed the prompt on the fly with this umT5 encoder instead of the run's text source: a
+    /// folder with the weights and tokenizer.json, the weights file, or a Hugging Face repo id
+    /// `org/name[@revision]` (as for `encode-text --text-encoder`).
     #[arg(long)]
-    pub text_encoder: Option<PathBuf>,
+    pub text_encoder: Option<String>,
     /// The tokenizer of --text-encoder (`tokenizer.json` or its folder; default: beside the
     /// weights).
     #[arg(long, requires = "text_encoder")]
@@ -51,42 +56,91 @@ pub struct PolicyArgs {
     pub device: String,
 }
 
-impl PolicyArgs {
-    /// The loading overrides.
-    pub fn options(&self) -> PolicyOptions {
-        PolicyOptions {
-            vae: self.vae.clone(),
-            text_encoder: self.text_encoder.clone(),
-            text_tokenizer: self.tokenizer.clone(),
-            steps: self.steps,
-        }
-    }
+/// Where the policy comes from.
+#[derive(Debug, Clone)]
+pub enum PolicySource {
+    /// An export, a training checkpoint, or a hub export (`--checkpoint`), with its label.
+    Located(PolicyLocation, String),
+    /// A finetune config's base model (`--config`).
+    Config(PathBuf),
+}
 
-    /// `(path, from_config)`: the export directory, or the finetune config of a base model.
-    pub fn source(&self) -> anyhow::Result<(PathBuf, bool)> {
-        match (&self.checkpoint, &self.config) {
-            (Some(dir), _) => Ok((dir.clone(), false)),
-            (None, Some(cfg)) => Ok((cfg.clone(), true)),
-            (None, None) => bail!("pass --checkpoint EXPORT_DIR or --config CONFIG.yaml"),
+impl PolicySource {
+    /// The label for logs and metadata (no host paths: a repo id, directory or file name).
+    pub fn label(&self) -> String {
+        match self {
+            Self::Located(_, l) => l.clone(),
+            Self::Config(p) => format!(
+                "{} (base model)",
+                p.file_name()
+                    .map_or_else(String::new, |n| n.to_string_lossy().into_owned())
+            ),
         }
     }
 }
 
-/// Load the policy at `path`: an export directory, or (`from_config`) the base model of a
-/// finetune config ([`policy_from_config`]); errors name the flag and the path.
+impl PolicyArgs {
+    /// The loading overrides (`--vae` and `--text-encoder` hub ids are resolved here).
+    pub fn options(&self) -> anyhow::Result<PolicyOptions> {
+        let opts = crate::hub::HubOptions::from_env();
+        let vae = self
+            .vae
+            .as_deref()
+            .map(|v| {
+                crate::hub::resolve_weights_file("--vae", v, crate::policy::VAE_FILE_NAMES, &opts)
+            })
+            .transpose()?;
+        let (text_encoder, hub_tokenizer) = match &self.text_encoder {
+            Some(t) => {
+                let (p, tok) = super::encode_text::resolve_encoder(t, self.tokenizer.is_none())?;
+                (Some(p), tok)
+            }
+            None => (None, None),
+        };
+        Ok(PolicyOptions {
+            vae,
+            text_encoder,
+            text_tokenizer: self.tokenizer.clone().or(hub_tokenizer),
+            steps: self.steps,
+        })
+    }
+
+    /// Where the policy comes from (a `--checkpoint` is located, hub ids resolved).
+    pub fn source(&self) -> anyhow::Result<PolicySource> {
+        match (&self.checkpoint, &self.config) {
+            (Some(c), _) => {
+                let (loc, label) = super::locate_policy(c)?;
+                Ok(PolicySource::Located(loc, label))
+            }
+            (None, Some(cfg)) => Ok(PolicySource::Config(cfg.clone())),
+            (None, None) => bail!(
+                "pass --checkpoint (an export, RUN/checkpoints/last, a run directory or a repo                  id) or --config CONFIG.yaml"
+            ),
+        }
+    }
+}
+
+/// Load the policy `src` names (an export, a training checkpoint exported in memory, or a
+/// finetune config's base model); errors name the flag and the path; the policy is labelled
+/// with [`PolicySource::label`].
 pub fn load_policy(
-    path: &Path,
-    from_config: bool,
+    src: &PolicySource,
     device: &candle_core::Device,
     opts: &PolicyOptions,
 ) -> anyhow::Result<Policy> {
-    if from_config {
-        policy_from_config(path, device, opts)
-            .with_context(|| format!("--config {}", path.display()))
-    } else {
-        Policy::load_with(path, device, opts)
-            .with_context(|| format!("--checkpoint {}", path.display()))
-    }
+    let mut p = match src {
+        PolicySource::Config(path) => policy_from_config(path, device, opts)
+            .with_context(|| format!("--config {}", path.display()))?,
+        PolicySource::Located(PolicyLocation::Export(dir), l) => {
+            Policy::load_with(dir, device, opts).with_context(|| format!("--checkpoint {l}"))?
+        }
+        PolicySource::Located(PolicyLocation::Training(ck), l) => {
+            super::export::policy_from_checkpoint(ck, device, opts)
+                .with_context(|| format!("--checkpoint {l} (a training checkpoint)"))?
+        }
+    };
+    p.set_label(src.label());
+    Ok(p)
 }
 
 /// Arguments of `robust-wam predict`.
@@ -95,10 +149,14 @@ pub struct PredictArgs {
     /// The policy and its sampling flags.
     #[command(flatten)]
     pub policy: PolicyArgs,
-    /// The LeRobot dataset to take the observation from (default: the one the policy was
-    /// trained on).
+    /// The LeRobot dataset to take the observation from: a dataset root or a Hugging Face
+    /// dataset id `org/name[@revision]` (default: the one the policy was trained on, when it is
+    /// a hub id or on this machine).
     #[arg(long)]
     pub dataset: Option<PathBuf>,
+    /// Revision (branch, tag or commit) of a --dataset hub id.
+    #[arg(long, requires = "dataset")]
+    pub revision: Option<String>,
     /// Episode index of the observation (dataset mode).
     #[arg(long, default_value_t = 0)]
     pub episode: usize,
@@ -130,8 +188,7 @@ pub fn policy_from_config(
     let cfg = FinetuneConfig::load(path, &[])?;
     cfg.validate()?;
     let mcfg = read_model_config(&cfg.model.config)?;
-    let ds = LeRobotDataset::open(&cfg.data.dataset)
-        .with_context(|| format!("data.dataset {}", cfg.data.dataset.display()))?;
+    let (ds, _) = super::open_dataset("data.dataset", &cfg.data.dataset, None)?;
     let stats = |key: &str| -> anyhow::Result<MinMax> {
         let (mut all, mut dim) = (vec![], 0);
         for ep in ds.episodes() {
@@ -152,8 +209,11 @@ pub fn policy_from_config(
         vae_config,
     );
     let model = match &cfg.model.checkpoint {
-        Some(p) => FastWam::load(&mcfg, p, device, candle_core::DType::F32)
-            .with_context(|| format!("model.checkpoint {}", p.display()))?,
+        Some(p) => {
+            let f = super::finetune::checkpoint_file(p)?;
+            FastWam::load(&mcfg, &f, device, candle_core::DType::F32)
+                .with_context(|| format!("model.checkpoint {}", p.display()))?
+        }
         None => FastWam::random(&mcfg, cfg.model.init_seed, device, candle_core::DType::F32)?,
     };
     Ok(Policy::assemble(
@@ -167,12 +227,21 @@ fn dataset_input(
     policy: &Policy,
     args: &PredictArgs,
 ) -> anyhow::Result<(PolicyInput, Vec<f32>, String)> {
-    let root = args
-        .dataset
-        .clone()
-        .unwrap_or_else(|| policy.spec().dataset.clone());
-    let ds = LeRobotDataset::open(&root)
-        .with_context(|| format!("--dataset {} (pass --dataset DIR)", root.display()))?;
+    let (ds, root) = match &args.dataset {
+        Some(d) => super::open_dataset("--dataset", d, args.revision.as_deref())?,
+        None => {
+            let d = &policy.spec().dataset;
+            let s = d.to_string_lossy();
+            if !d.is_dir() && !crate::hub::looks_like_repo_id(&s) {
+                bail!(
+                    "the policy was trained on the local dataset `{s}`, which is not on this \
+                     machine: pass --dataset DIR (a LeRobot dataset root or a hub id), or give \
+                     the observation with --image, --state and --prompt"
+                );
+            }
+            super::open_dataset("--dataset (the policy's dataset)", d, None)?
+        }
+    };
     let ep = ds.episode(args.episode)?.clone();
     if args.frame >= ep.length {
         bail!(
@@ -277,13 +346,9 @@ fn rows(v: &[f32], a: usize) -> Vec<Vec<f32>> {
 pub fn run(args: PredictArgs) -> anyhow::Result<PolicyOutput> {
     let device = parse_device(&args.policy.device)?;
     let t0 = std::time::Instant::now();
-    let (path, from_config) = args.policy.source()?;
-    let policy = load_policy(&path, from_config, &device, &args.policy.options())?;
-    let source = if from_config {
-        format!("{} (base model)", path.display())
-    } else {
-        path.display().to_string()
-    };
+    let src = args.policy.source()?;
+    let policy = load_policy(&src, &device, &args.policy.options()?)?;
+    let source = src.label();
     let load_s = t0.elapsed().as_secs_f64();
     let given = !args.images.is_empty() || args.state.is_some();
     let (input, gt, what) = if given {

@@ -11,7 +11,7 @@ use std::time::Duration;
 use anyhow::{bail, Context};
 use clap::Args;
 
-use crate::commands::predict::{load_policy, PolicyArgs};
+use crate::commands::predict::{load_policy, PolicyArgs, PolicySource};
 use crate::serve::adapter::PolicyServer;
 use crate::serve::server::DEFAULT_MAX_CONNECTIONS;
 use crate::serve::{BoxError, ObsMapping, ServeConfig, Server};
@@ -99,15 +99,12 @@ pub fn mapping_from_args(args: &ServeArgs, cameras: &[String]) -> anyhow::Result
 
 /// Run the command (until Ctrl-C).
 pub fn run(args: ServeArgs) -> anyhow::Result<()> {
-    let (path, from_config) = args.policy.source()?;
-    let flag = if from_config {
-        "--config"
-    } else {
-        "--checkpoint"
-    };
-    let source = path
-        .canonicalize()
-        .with_context(|| format!("{flag} {}", path.display()))?;
+    // located (and a hub id resolved) before binding; the label holds no host path
+    let source = args.policy.source()?;
+    if let PolicySource::Config(p) = &source {
+        p.canonicalize()
+            .with_context(|| format!("--config {}", p.display()))?;
+    }
     if args.max_connections == 0 {
         bail!("--max-connections 0: give at least 1 (default {DEFAULT_MAX_CONNECTIONS})");
     }
@@ -142,11 +139,7 @@ pub fn run(args: ServeArgs) -> anyhow::Result<()> {
              the server hold a message as large as it sends"
         );
     }
-    let label = if from_config {
-        format!("{} (base model)", source.display())
-    } else {
-        source.display().to_string()
-    };
+    let label = source.label();
     println!("robust-wam serve: ws://{addr} (loading {label})");
     let stop = server.shutdown_handle();
     let pressed = Arc::new(AtomicBool::new(false));
@@ -159,13 +152,13 @@ pub fn run(args: ServeArgs) -> anyhow::Result<()> {
         stop.shutdown();
     })
     .context("installing the Ctrl-C handler")?;
-    let opts = args.policy.options();
+    let opts = args.policy.options()?;
     let device_name = args.policy.device.clone();
     let seed = args.policy.seed;
     server
         .run(move || -> Result<PolicyServer, BoxError> {
             let device = parse_device(&device_name)?;
-            let policy = load_policy(&source, from_config, &device, &opts)?;
+            let policy = load_policy(&source, &device, &opts)?;
             let mapping = mapping_from_args(&args, policy.cameras())?;
             let served = PolicyServer::new(policy, mapping, seed, label)?;
             let m = served.mapping();

@@ -159,11 +159,15 @@ pub struct PolicySpec {
     pub state_stats: MinMax,
     /// Where the text context comes from.
     pub text: TextSpec,
-    /// The video VAE weights (absolute path at finetune time; `predict --vae` overrides).
+    /// The video VAE weights: a path relative to the policy directory (an export holds its
+    /// copy), an absolute path (a run's own `policy.json`), or a Hugging Face id
+    /// `org/name[@rev][:file]`; `predict --vae` overrides.
     pub vae: PathBuf,
     /// The VAE architecture.
     pub vae_config: VaeConfig,
-    /// The dataset the statistics come from (provenance).
+    /// The dataset the statistics come from (provenance): a Hugging Face dataset id, the
+    /// absolute path in a run's own `policy.json`, or (an export of a local dataset) only the
+    /// dataset directory's name.
     pub dataset: PathBuf,
 }
 
@@ -185,6 +189,36 @@ impl PolicySpec {
         crate::util::atomic_write(path, text.as_bytes()).map_err(|e| file_err(path, e))
     }
 }
+
+/// A file named in `policy.json`: relative to the policy directory `dir` (what an export
+/// holds), absolute, or a Hugging Face id `org/name[@rev][:file]` resolved through
+/// [`crate::hub`].
+pub fn resolve_in(dir: &Path, p: &Path, what: &str) -> Result<PathBuf> {
+    if p.is_absolute() {
+        return Ok(p.to_path_buf());
+    }
+    let local = dir.join(p);
+    let s = p.to_string_lossy();
+    let id = s.split_once(':').map_or(s.as_ref(), |(i, _)| i);
+    if local.exists() || !crate::hub::looks_like_repo_id(id) {
+        return Ok(local);
+    }
+    crate::hub::resolve_weights_file(
+        what,
+        &s,
+        VAE_FILE_NAMES,
+        &crate::hub::HubOptions::from_env(),
+    )
+    .map_err(|e| file_err(&local, e))
+}
+
+/// The file names a VAE repo id without `:file` is searched for (Wan2.2's release first).
+pub const VAE_FILE_NAMES: &[&str] = &[
+    "Wan2.2_VAE.pth",
+    "vae.safetensors",
+    "vae.pth",
+    "diffusion_pytorch_model.safetensors",
+];
 
 /// Read a FastWAM model config (YAML).
 pub fn read_model_config(path: &Path) -> Result<FastWamConfig> {
@@ -308,7 +342,7 @@ pub struct Policy {
     spec: PolicySpec,
     steps: usize,
     device: Device,
-    source: PathBuf,
+    label: String,
 }
 
 /// What to override when loading a policy.
@@ -455,7 +489,10 @@ impl Policy {
                 format!("family `{}`: only fastwam is supported", spec.family),
             ));
         }
-        let vae_path = opts.vae.clone().unwrap_or_else(|| spec.vae.clone());
+        let vae_path = match &opts.vae {
+            Some(p) => p.clone(),
+            None => resolve_in(source, &spec.vae, "the VAE (policy.json `vae`)")?,
+        };
         let vae = load_vae(&vae_path, &spec.vae_config, device).map_err(|e| match e {
             PolicyError::File { path, msg } => PolicyError::File {
                 path,
@@ -470,7 +507,15 @@ impl Policy {
                 spec.text.context_len(),
                 device,
             )?,
-            None => TextContext::from_spec(&spec.text, device)?,
+            None => {
+                let mut t = spec.text.clone();
+                if let TextSpec::Umt5Cache { dir, .. } = &mut t {
+                    if dir.is_relative() {
+                        *dir = source.join(&*dir);
+                    }
+                }
+                TextContext::from_spec(&t, device)?
+            }
         };
         let dim = model_config.video_dit_config.text_dim;
         if text.dim() != Some(dim) && text.dim().is_some() {
@@ -509,7 +554,9 @@ impl Policy {
             spec,
             steps,
             device: device.clone(),
-            source: source.to_path_buf(),
+            label: source
+                .file_name()
+                .map_or_else(String::new, |n| n.to_string_lossy().into_owned()),
         })
     }
 
@@ -558,11 +605,22 @@ impl Policy {
         self.steps
     }
 
-    /// What a client needs to know (served as openpi's metadata map).
+    /// Name the policy in logs and metadata (a repo id or a directory name, never a host path;
+    /// default: the policy directory's name).
+    pub fn set_label(&mut self, label: impl Into<String>) {
+        self.label = label.into();
+    }
+
+    /// The label ([`Policy::set_label`]).
+    pub fn label(&self) -> &str {
+        &self.label
+    }
+
+    /// What a client needs to know (served as openpi's metadata map; no host paths).
     pub fn metadata(&self) -> serde_json::Value {
         serde_json::json!({
             "family": self.spec.family,
-            "source": self.source.display().to_string(),
+            "source": self.label,
             "cameras": self.spec.video_cameras,
             "image_size": self.spec.image_size,
             "state_dim": self.state_dim(),
@@ -648,7 +706,7 @@ impl Policy {
             return Err(PolicyError::NonFinite(format!(
                 "the model produced {bad} non-finite values in its [{l} x {a}] action chunk for \
                  this observation (weights of {} under this input); no actions returned",
-                self.source.display()
+                self.label
             )));
         }
         let actions = norm

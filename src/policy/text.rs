@@ -30,7 +30,8 @@ pub enum TextSpec {
     },
     /// FastWAM's umT5 cache directory.
     Umt5Cache {
-        /// The cache directory (absolute).
+        /// The cache directory: absolute in a run's own `policy.json`, relative to the policy
+        /// directory in an export (which holds the embeddings of its dataset's tasks).
         dir: PathBuf,
         /// Rows (128 for FastWAM).
         context_len: usize,
@@ -150,10 +151,18 @@ impl TextContext {
             Kind::StandIn { len, dim } => {
                 format!("stand_in (deterministic N(0,1) per task string, NOT umT5) [{len}, {dim}]")
             }
-            Kind::Cache { dir, len, enc_id } => {
-                format!("umt5_cache {} (len {len}, enc_id {enc_id})", dir.display())
-            }
-            Kind::Encoder(e) => format!("umt5 encoder {}", e.weights_path().display()),
+            // directory and file names only: this goes into serve's metadata (no host paths)
+            Kind::Cache { dir, len, enc_id } => format!(
+                "umt5_cache {} (len {len}, enc_id {enc_id})",
+                dir.file_name()
+                    .map_or_else(String::new, |n| n.to_string_lossy().into_owned())
+            ),
+            Kind::Encoder(e) => format!(
+                "umt5 encoder {}",
+                e.weights_path()
+                    .file_name()
+                    .map_or_else(String::new, |n| n.to_string_lossy().into_owned())
+            ),
         }
     }
 

@@ -350,7 +350,58 @@ impl FinetuneConfig {
             path: path.display().to_string(),
             source,
         })?;
-        Self::from_yaml(&text, overrides, &path.display().to_string())
+        let mut cfg = Self::from_yaml(&text, overrides, &path.display().to_string())?;
+        let set: Vec<&str> = overrides
+            .iter()
+            .filter_map(|o| o.split_once('=').map(|(k, _)| k))
+            .collect();
+        // a run's own config.yaml (beside its policy.json / checkpoints/) holds absolute paths
+        // (earlier versions wrote them relative to the working directory): taken as written
+        let dir = path.parent().unwrap_or(Path::new(""));
+        let saved_run_config = path.file_name().is_some_and(|n| n == "config.yaml")
+            && (dir.join("policy.json").is_file() || dir.join("checkpoints").is_dir());
+        if !saved_run_config {
+            cfg.resolve_paths(dir, &set);
+        }
+        Ok(cfg)
+    }
+
+    /// Resolve the relative paths written in the config file against `base` (the file's
+    /// directory), not the working directory: `model.config`, `model.checkpoint`,
+    /// `model.vae`, `data.dataset`, `data.targets`, `data.text.dir`, `train.output_dir`. Keys
+    /// in `set` (given with `--set`, relative to the working directory) are left as they are,
+    /// and so is a value of `model.checkpoint`, `model.vae` or `data.dataset` that does not exist
+    /// under `base` and has the shape of a Hugging Face repo id (`org/name[@rev]`, resolved
+    /// through [`crate::hub`] when opened).
+    pub fn resolve_paths(&mut self, base: &Path, set: &[&str]) {
+        let join = |key: &str, p: &mut PathBuf, hub: bool| {
+            if set.contains(&key) || p.is_absolute() || p.as_os_str().is_empty() {
+                return;
+            }
+            let j = crate::hub::join_clean(base, p);
+            let s = p.to_string_lossy();
+            let weights_id = s
+                .split_once(':')
+                .map_or(s.as_ref(), |(id, _)| id)
+                .to_string();
+            if hub && !j.exists() && crate::hub::looks_like_repo_id(&weights_id) {
+                return;
+            }
+            *p = j;
+        };
+        join("model.config", &mut self.model.config, false);
+        if let Some(c) = self.model.checkpoint.as_mut() {
+            join("model.checkpoint", c, true);
+        }
+        if let Some(v) = self.model.vae.as_mut() {
+            join("model.vae", v, true);
+        }
+        join("data.dataset", &mut self.data.dataset, true);
+        join("data.targets", &mut self.data.targets, false);
+        if let TextSource::Umt5Cache { dir, .. } = &mut self.data.text {
+            join("data.text.dir", dir, false);
+        }
+        join("train.output_dir", &mut self.train.output_dir, false);
     }
 
     /// Parse YAML text (`origin` names it in errors) and apply overrides.
