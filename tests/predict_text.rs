@@ -69,10 +69,16 @@ fn umt5_cache_in_finetune_and_predict_and_on_the_fly_encoding() {
     assert!(spec.contains("umt5_cache"), "{spec}");
     let ex = tmp.path().join("export");
     ok(&export_last(&run, &ex, &[]), "export");
+    // the export holds the embeddings of the dataset's tasks, named relative to itself
+    let pj: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(ex.join("policy.json")).unwrap()).unwrap();
+    assert_eq!(pj["text"]["dir"], "text_embeds", "{pj}");
+    assert!(std::fs::read_dir(ex.join("text_embeds")).unwrap().count() > 0);
     let predict = |extra: &[&str], out: &Path| {
         bin()
             .args(["predict", "--checkpoint"])
             .arg(&ex)
+            .args(["--dataset", "tests/fixtures/datasets/mw-v30-image"])
             .args(["--episode", "2", "--frame", "4"])
             .args(extra)
             .arg("--out")
