@@ -373,7 +373,8 @@ impl FinetuneConfig {
 
     /// Resolve the relative paths written in the config file against `base` (the file's
     /// directory), not the working directory: `model.config`, `model.checkpoint`,
-    /// `model.vae`, `data.dataset`, `data.targets`, `data.text.dir`, `train.output_dir`. Keys
+    /// `model.vae`, `data.dataset`, `data.targets`, `data.text.dir`, `data.stats`,
+    /// `train.output_dir`. Keys
     /// in `set` (given with `--set`, relative to the working directory) are left as they are,
     /// and so is a value of `model.checkpoint`, `model.vae` or `data.dataset` that does not exist
     /// under `base` and has the shape of a Hugging Face repo id (`org/name[@rev]`, resolved
@@ -405,6 +406,9 @@ impl FinetuneConfig {
         join("data.targets", &mut self.data.targets, false);
         if let TextSource::Umt5Cache { dir, .. } = &mut self.data.text {
             join("data.text.dir", dir, false);
+        }
+        if let Some(s) = self.data.stats.as_mut() {
+            join("data.stats", s, false);
         }
         join("train.output_dir", &mut self.train.output_dir, false);
     }
