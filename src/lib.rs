@@ -15,12 +15,14 @@
 //! - [`torch_pt`]: `torch.save` (`.pt` zip + pickle) archives, read and written without PyTorch.
 //! - [`serve`]: the openpi websocket policy server behind `robust-wam serve`.
 //! - [`commands`]: one module per `robust-wam` subcommand.
+//! - [`plot`]: bar and line charts as PNG files (plotters, embedded font).
 //! - [`util`]: small shared helpers (atomic writes, hashing, progress).
 
 pub mod commands;
 pub mod data;
 pub mod hub;
 pub mod nn;
+pub mod plot;
 pub mod policy;
 pub mod robust;
 pub mod serve;
