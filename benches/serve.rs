@@ -133,6 +133,7 @@ fn build(case: &Case) -> Policy {
         vae: root().join("tests/fixtures/fastwam/vae_encode.safetensors"),
         vae_config: tiny_vae(),
         dataset: root().join("tests/fixtures/datasets/mw-v30-image"),
+        split: None,
     };
     Policy::assemble(
         model,

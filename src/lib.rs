@@ -14,12 +14,14 @@
 //! - [`policy`]: inference — an exported WAM as a policy (observation in, action chunk out).
 //! - [`torch_pt`]: `torch.save` (`.pt` zip + pickle) archives, read and written without PyTorch.
 //! - [`serve`]: the openpi websocket policy server behind `robust-wam serve`.
+//! - [`eval`]: offline robustness evaluation (perturbation suites on held-out episodes).
 //! - [`commands`]: one module per `robust-wam` subcommand.
 //! - [`plot`]: bar and line charts as PNG files (plotters, embedded font).
 //! - [`util`]: small shared helpers (atomic writes, hashing, progress).
 
 pub mod commands;
 pub mod data;
+pub mod eval;
 pub mod hub;
 pub mod nn;
 pub mod plot;

@@ -201,7 +201,32 @@ pub fn run(args: FinetuneArgs) -> anyhow::Result<()> {
         seed: cfg.train.seed,
     };
     let text = spec.text.clone();
-    let mut inner = LeRobotSource::new(ds, targets, cfg.robust.clone(), vae, spec, device)?;
+    let split = cfg
+        .data
+        .split
+        .as_ref()
+        .map(|s| {
+            let eps: Vec<usize> = ds.episodes().iter().map(|e| e.index).collect();
+            s.resolve(&eps)
+        })
+        .transpose()?;
+    if let Some(s) = &split {
+        eprintln!(
+            "data.split: {} training episodes, {} held out {:?} (never a training window)",
+            s.train_episodes.len(),
+            s.eval_episodes.len(),
+            s.eval_episodes
+        );
+    }
+    let mut inner = LeRobotSource::with_split(
+        ds,
+        targets,
+        cfg.robust.clone(),
+        vae,
+        spec,
+        device,
+        split.as_ref(),
+    )?;
     if cfg.robust.num_queries() > 0 && facts.target_stride > 1 {
         eprintln!(
             "targets stored every {s} frames (extract-targets --frame-stride {s}): windows start \
@@ -219,6 +244,7 @@ pub fn run(args: FinetuneArgs) -> anyhow::Result<()> {
         vae_path,
         vae_cfg,
     );
+    let pspec = crate::policy::PolicySpec { split, ..pspec };
     let eval = (cfg.train.eval_every > 0)
         .then(|| eval_hook(&mut inner, cfg.train.eval_samples, cfg.train.seed, &model))
         .transpose()?;
@@ -358,5 +384,6 @@ pub fn policy_spec(
         vae,
         vae_config,
         dataset: absolute(&cfg.data.dataset),
+        split: None,
     }
 }

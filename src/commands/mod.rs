@@ -3,6 +3,7 @@
 use clap::{Parser, Subcommand};
 
 pub mod encode_text;
+pub mod eval;
 pub mod export;
 pub mod extract_targets;
 pub mod finetune;
@@ -32,6 +33,8 @@ enum Command {
     Predict(predict::PredictArgs),
     /// Serve an exported checkpoint over openpi's websocket protocol (openpi-client, LIBERO).
     Serve(serve::ServeArgs),
+    /// Robustness of exported checkpoints on held-out episodes under a perturbation suite, side by side.
+    Eval(eval::EvalArgs),
     /// Compare our model against a reference fixture case; exits non-zero above the tolerance.
     Parity(parity::ParityArgs),
 }
@@ -49,6 +52,7 @@ impl Cli {
             Command::Parity(args) => parity::run(args),
             Command::Predict(args) => predict::run(args).map(|_| ()),
             Command::Serve(args) => serve::run(args),
+            Command::Eval(args) => eval::run(args),
         }
     }
 }

@@ -161,6 +161,63 @@ pub fn policy_from_config(
     )?)
 }
 
+/// One dataset frame as a policy sees it: the images of the policy's cameras, the raw proprio
+/// row, the episode's task, and the ground-truth actions `t .. t+L−1` (raw, each index past
+/// the episode's end clamped to its last frame; `valid_steps` of them are inside the episode).
+#[derive(Debug, Clone)]
+pub struct DatasetFrame {
+    /// One image per camera of the policy.
+    pub images: BTreeMap<String, image::RgbImage>,
+    /// The raw proprio row.
+    pub state: Vec<f32>,
+    /// The episode's (first) task string.
+    pub task: String,
+    /// `[L, a]` row-major raw actions, clamped at the episode's end.
+    pub actions: Vec<f32>,
+    /// Action steps inside the episode (`min(L, len − t)`).
+    pub valid_steps: usize,
+}
+
+/// Read frame `frame` of episode `episode` for `policy` (`predict`'s dataset mode, `eval`'s
+/// windows); errors name the episode and frame.
+pub fn dataset_frame(
+    policy: &Policy,
+    ds: &LeRobotDataset,
+    episode: usize,
+    frame: usize,
+) -> anyhow::Result<DatasetFrame> {
+    let ep = ds.episode(episode)?.clone();
+    if frame >= ep.length {
+        bail!(
+            "--frame {frame}: episode {episode} has {} frames (0..{})",
+            ep.length,
+            ep.length - 1
+        );
+    }
+    let mut images = BTreeMap::new();
+    for cam in policy.cameras() {
+        let mut f = ds.frames(episode, cam, &[frame])?;
+        images.insert(cam.clone(), f.remove(0));
+    }
+    let spec = policy.spec();
+    let (s, sd) = ds.column_f32(episode, &spec.state_key)?;
+    let state = s[frame * sd..(frame + 1) * sd].to_vec();
+    let (a, ad) = ds.column_f32(episode, &spec.action_key)?;
+    let actions = (0..policy.horizon())
+        .flat_map(|i| {
+            let f = (frame + i).min(ep.length - 1);
+            a[f * ad..(f + 1) * ad].to_vec()
+        })
+        .collect();
+    Ok(DatasetFrame {
+        images,
+        state,
+        task: ep.tasks.first().cloned().unwrap_or_default(),
+        actions,
+        valid_steps: policy.horizon().min(ep.length - frame),
+    })
+}
+
 /// The observation from a dataset frame, and the ground-truth actions `t .. t+L−1` (clamped to
 /// the episode end).
 fn dataset_input(
@@ -173,34 +230,10 @@ fn dataset_input(
         .unwrap_or_else(|| policy.spec().dataset.clone());
     let ds = LeRobotDataset::open(&root)
         .with_context(|| format!("--dataset {} (pass --dataset DIR)", root.display()))?;
-    let ep = ds.episode(args.episode)?.clone();
-    if args.frame >= ep.length {
-        bail!(
-            "--frame {}: episode {} has {} frames (0..{})",
-            args.frame,
-            args.episode,
-            ep.length,
-            ep.length - 1
-        );
-    }
-    let mut images = BTreeMap::new();
-    for cam in policy.cameras() {
-        let mut f = ds.frames(args.episode, cam, &[args.frame])?;
-        images.insert(cam.clone(), f.remove(0));
-    }
-    let spec = policy.spec();
-    let (s, sd) = ds.column_f32(args.episode, &spec.state_key)?;
-    let state = s[args.frame * sd..(args.frame + 1) * sd].to_vec();
-    let (a, ad) = ds.column_f32(args.episode, &spec.action_key)?;
-    let gt = (0..policy.horizon())
-        .flat_map(|i| {
-            let f = (args.frame + i).min(ep.length - 1);
-            a[f * ad..(f + 1) * ad].to_vec()
-        })
-        .collect();
+    let f = dataset_frame(policy, &ds, args.episode, args.frame)?;
     let prompt = match &args.prompt {
         Some(p) => p.clone(),
-        None => ep.tasks.first().cloned().unwrap_or_default(),
+        None => f.task,
     };
     let what = format!(
         "{} episode {} frame {}",
@@ -210,12 +243,12 @@ fn dataset_input(
     );
     Ok((
         PolicyInput {
-            images,
-            state,
+            images: f.images,
+            state: f.state,
             prompt,
             seed: args.policy.seed,
         },
-        gt,
+        f.actions,
         what,
     ))
 }

@@ -165,6 +165,10 @@ pub struct PolicySpec {
     pub vae_config: VaeConfig,
     /// The dataset the statistics come from (provenance).
     pub dataset: PathBuf,
+    /// The run's held-out split (`data.split`), when it had one: `eval` defaults to its
+    /// `eval_episodes`, and the statistics come from its `train_episodes` only.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub split: Option<crate::train::config::Split>,
 }
 
 impl PolicySpec {

@@ -175,6 +175,133 @@ pub struct DataSection {
     /// `config.yaml` at start, so a resume with targets of another teacher is refused.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub teacher_sha256: Option<String>,
+    /// Held-out episodes ([`SplitConfig`]): training windows never come from them; the run's
+    /// `policy.json` records the split, so `eval` defaults to them. `null`: every episode trains.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub split: Option<SplitConfig>,
+}
+
+/// `data.split` — which episodes are held out for evaluation: an explicit list
+/// (`eval_episodes: [3, 7]`) or a fraction drawn with a seed (`eval_fraction: 0.2, seed: 0`).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct SplitConfig {
+    /// The held-out episode indices.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub eval_episodes: Option<Vec<usize>>,
+    /// The fraction of episodes held out (0 < f < 1; at least one episode), chosen by `seed`.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub eval_fraction: Option<f64>,
+    /// Seed of the `eval_fraction` draw.
+    #[serde(default)]
+    pub seed: u64,
+}
+
+/// A resolved split: the training and the held-out episode indices (sorted). Recorded in
+/// `policy.json` (`split`), so exports carry it.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Split {
+    /// Episodes the run trains on.
+    pub train_episodes: Vec<usize>,
+    /// Episodes held out (never a training window).
+    pub eval_episodes: Vec<usize>,
+}
+
+impl SplitConfig {
+    /// Resolve against the dataset's episode indices; errors name the key and the value.
+    pub fn resolve(&self, episodes: &[usize]) -> Result<Split, ConfigError> {
+        let eval: Vec<usize> = match (&self.eval_episodes, self.eval_fraction) {
+            (Some(_), Some(_)) => {
+                return Err(invalid(
+                    "data.split",
+                    "give either eval_episodes or eval_fraction, not both",
+                ))
+            }
+            (None, None) => {
+                return Err(invalid(
+                    "data.split",
+                    "give eval_episodes: [..] or eval_fraction: F (with seed: N), or remove \
+                     data.split to train on every episode",
+                ))
+            }
+            (Some(list), None) => {
+                if list.is_empty() {
+                    return Err(invalid(
+                        "data.split.eval_episodes",
+                        "[] holds out nothing; list episodes or remove data.split",
+                    ));
+                }
+                for e in list {
+                    if !episodes.contains(e) {
+                        return Err(invalid(
+                            "data.split.eval_episodes",
+                            format!(
+                                "episode {e} is not in the dataset (its episodes: {})",
+                                ranges(episodes)
+                            ),
+                        ));
+                    }
+                }
+                let mut l = list.clone();
+                l.sort_unstable();
+                l.dedup();
+                l
+            }
+            (None, Some(f)) => {
+                if !(f > 0.0 && f < 1.0) {
+                    return Err(invalid(
+                        "data.split.eval_fraction",
+                        format!("{f}: use a fraction strictly between 0 and 1"),
+                    ));
+                }
+                use rand::seq::SliceRandom;
+                use rand::SeedableRng;
+                let n = ((episodes.len() as f64 * f).round() as usize).max(1);
+                let mut order = episodes.to_vec();
+                order.sort_unstable();
+                order.shuffle(&mut rand::rngs::StdRng::seed_from_u64(self.seed));
+                let mut l = order[..n.min(order.len())].to_vec();
+                l.sort_unstable();
+                l
+            }
+        };
+        let mut train: Vec<usize> = episodes
+            .iter()
+            .copied()
+            .filter(|e| !eval.contains(e))
+            .collect();
+        train.sort_unstable();
+        if train.is_empty() {
+            let (key, val) = match self.eval_fraction {
+                Some(f) => ("data.split.eval_fraction", format!("{f}")),
+                None => ("data.split.eval_episodes", format!("{eval:?}")),
+            };
+            return Err(invalid(
+                key,
+                format!(
+                    "{val} holds out all {} episodes of the dataset, leaving no training \
+                     episode; hold out fewer",
+                    episodes.len()
+                ),
+            ));
+        }
+        Ok(Split {
+            train_episodes: train,
+            eval_episodes: eval,
+        })
+    }
+}
+
+/// `0..8` / `0, 2, 5` for an error message.
+fn ranges(v: &[usize]) -> String {
+    let mut s = v.to_vec();
+    s.sort_unstable();
+    if s.windows(2).all(|w| w[1] == w[0] + 1) && !s.is_empty() {
+        format!("{}..={}", s[0], s[s.len() - 1])
+    } else {
+        format!("{s:?}")
+    }
 }
 
 fn d_eval_samples() -> usize {
@@ -921,6 +1048,64 @@ mod tests {
             .unwrap_err()
             .to_string();
         assert!(e.contains("64 × 80") && e.contains("[64, 48]"), "{e}");
+    }
+
+    #[test]
+    fn split_resolves_and_names_bad_values() {
+        let eps: Vec<usize> = (0..9).collect();
+        let split = |over: &[&str]| {
+            tiny(over)
+                .unwrap()
+                .data
+                .split
+                .expect("data.split")
+                .resolve(&eps)
+        };
+        let s = split(&["data.split={eval_episodes: [7, 3]}"]).unwrap();
+        assert_eq!(s.eval_episodes, vec![3, 7]);
+        assert_eq!(s.train_episodes, vec![0, 1, 2, 4, 5, 6, 8]);
+        // a fraction: round(0.25 · 9) = 2 episodes, the same for the same seed
+        let a = split(&["data.split={eval_fraction: 0.25, seed: 4}"]).unwrap();
+        assert_eq!(a.eval_episodes.len(), 2);
+        assert_eq!(
+            a,
+            split(&["data.split={eval_fraction: 0.25, seed: 4}"]).unwrap()
+        );
+        assert_eq!(a.train_episodes.len() + 2, 9);
+        let e = split(&["data.split={eval_episodes: [3, 42]}"])
+            .unwrap_err()
+            .to_string();
+        assert!(
+            e.contains("data.split.eval_episodes")
+                && e.contains("episode 42")
+                && e.contains("0..=8"),
+            "{e}"
+        );
+        let all = format!("data.split={{eval_episodes: {eps:?}}}");
+        let e = split(&[all.as_str()]).unwrap_err().to_string();
+        assert!(
+            e.contains("data.split.eval_episodes") && e.contains("no training episode"),
+            "{e}"
+        );
+        let e = split(&["data.split={eval_fraction: 1.5}"])
+            .unwrap_err()
+            .to_string();
+        assert!(
+            e.contains("data.split.eval_fraction") && e.contains("1.5"),
+            "{e}"
+        );
+        let e = split(&["data.split={eval_fraction: 0.99}"])
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("no training episode"), "{e}");
+        let e = split(&["data.split={eval_fraction: 0.5, eval_episodes: [1]}"])
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("not both"), "{e}");
+        let e = tiny(&["data.split={eval_episode: [1]}"])
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("eval_episode"), "{e}");
     }
 
     #[test]

@@ -35,6 +35,7 @@ use rand::rngs::StdRng;
 use rand::seq::SliceRandom;
 use rand::SeedableRng;
 
+use super::config::Split;
 use super::trainer::{splitmix64, BatchSource};
 use super::TrainError;
 use crate::data::LeRobotDataset;
@@ -112,6 +113,7 @@ pub struct LeRobotSource {
     spec: SourceSpec,
     device: Device,
     windows: Vec<(usize, usize)>,
+    heldout: Vec<(usize, usize)>,
     columns: HashMap<usize, (Vec<f32>, Vec<f32>)>,
     target_cache: HashMap<usize, EpisodeTargets>,
     action_dim: usize,
@@ -132,6 +134,22 @@ impl LeRobotSource {
         spec: SourceSpec,
         device: Device,
     ) -> Result<Self, TrainError> {
+        Self::with_split(ds, targets, robust, vae, spec, device, None)
+    }
+
+    /// [`Self::new`] with a held-out split: training windows and the statistics come from
+    /// `split.train_episodes` only; the windows of `split.eval_episodes` are kept apart for
+    /// [`Self::spread_windows`] (the in-training evaluation) and never enter the stream.
+    pub fn with_split(
+        ds: LeRobotDataset,
+        targets: Option<Targets>,
+        robust: RobustConfig,
+        vae: WanVaeEncoder,
+        spec: SourceSpec,
+        device: Device,
+        split: Option<&Split>,
+    ) -> Result<Self, TrainError> {
+        let mut heldout = vec![];
         let mut columns = HashMap::new();
         let mut all_a = vec![];
         let mut all_s = vec![];
@@ -149,6 +167,11 @@ impl LeRobotSource {
             let (s, e) = ds.column_f32(ep.index, &spec.state_key).map_err(data_err)?;
             check_finite(&ds, ep.index, &spec.action_key, &a, d)?;
             check_finite(&ds, ep.index, &spec.state_key, &s, e)?;
+            if split.is_some_and(|sp| sp.eval_episodes.contains(&ep.index)) {
+                heldout.extend((0..ep.length).step_by(start_stride).map(|t| (ep.index, t)));
+                columns.insert(ep.index, (a, s));
+                continue;
+            }
             ad = d;
             sd = e;
             all_a.extend_from_slice(&a);
@@ -157,7 +180,11 @@ impl LeRobotSource {
             windows.extend((0..ep.length).step_by(start_stride).map(|t| (ep.index, t)));
         }
         if windows.is_empty() {
-            return Err(data_err("the dataset has no frames"));
+            return Err(data_err(if split.is_some() {
+                "data.split leaves no training frames"
+            } else {
+                "the dataset has no frames"
+            }));
         }
         if let Some(&d) = spec.delta_action_dims.iter().find(|&&d| d >= ad) {
             return Err(data_err(format!(
@@ -178,6 +205,7 @@ impl LeRobotSource {
             device,
             windows,
             columns,
+            heldout,
             target_cache: HashMap::new(),
             action_dim: ad,
             state_dim: sd,
@@ -274,11 +302,27 @@ impl BatchSource<FastWam> for LeRobotSource {
 }
 
 impl LeRobotSource {
-    /// `n` windows spread evenly over the dataset (the fixed evaluation set), in order.
+    /// `n` windows spread evenly over the held-out episodes when the run has a split, over
+    /// the training windows otherwise (the fixed evaluation set), in order.
     pub fn spread_windows(&self, n: usize) -> Vec<(usize, usize)> {
-        let len = self.windows.len();
+        let w = if self.heldout.is_empty() {
+            &self.windows
+        } else {
+            &self.heldout
+        };
+        let len = w.len();
         let n = n.clamp(1, len);
-        (0..n).map(|i| self.windows[i * len / n]).collect()
+        (0..n).map(|i| w[i * len / n]).collect()
+    }
+
+    /// Every training window `(episode, t)` (the stream visits each once per epoch).
+    pub fn train_windows(&self) -> &[(usize, usize)] {
+        &self.windows
+    }
+
+    /// The held-out windows (empty without a split).
+    pub fn heldout_windows(&self) -> &[(usize, usize)] {
+        &self.heldout
     }
 
     /// The batch (and targets `[B, K, d_z]` when the run has queries) of the given
@@ -344,5 +388,70 @@ impl LeRobotSource {
             Some(Tensor::stack(&tgts, 0)?) // [B, K, d_z]
         };
         Ok((batch, targets))
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::train::config::SplitConfig;
+
+    /// With a split, no window of the training stream (two epochs) is in a held-out episode,
+    /// every training episode is visited, and the in-training evaluation uses held-out windows.
+    #[test]
+    fn training_windows_never_come_from_eval_episodes() {
+        let root = std::path::Path::new(env!("CARGO_MANIFEST_DIR"));
+        let ds = LeRobotDataset::open(&root.join("tests/fixtures/datasets/mw-v30-image")).unwrap();
+        let eps: Vec<usize> = ds.episodes().iter().map(|e| e.index).collect();
+        let split = SplitConfig {
+            eval_episodes: Some(vec![2, 5]),
+            eval_fraction: None,
+            seed: 0,
+        }
+        .resolve(&eps)
+        .unwrap();
+        let cfg = crate::train::config::FinetuneConfig::from_yaml(
+            include_str!("../../configs/robust_tiny.yaml"),
+            &["robust.ablation=baseline".into()],
+            "robust_tiny.yaml",
+        )
+        .unwrap();
+        let vae = crate::policy::load_vae(
+            &root.join("tests/fixtures/fastwam/vae_encode.safetensors"),
+            cfg.model.vae_config.as_ref().unwrap(),
+            &Device::Cpu,
+        )
+        .unwrap();
+        let spec = SourceSpec {
+            batch_size: 2,
+            horizon: 8,
+            ratio: 1,
+            video_cameras: cfg.data.video_cameras.clone(),
+            image_size: [64, 64],
+            action_key: "action".into(),
+            state_key: "observation.state".into(),
+            text: TextSpec::StandIn {
+                context_len: 8,
+                dim: 32,
+            },
+            delta_action_dims: vec![],
+            seed: 0,
+        };
+        let src = LeRobotSource::with_split(
+            ds,
+            None,
+            cfg.robust.clone(),
+            vae,
+            spec,
+            Device::Cpu,
+            Some(&split),
+        )
+        .unwrap();
+        let n = src.num_windows() as u64;
+        let seen: std::collections::BTreeSet<usize> = (0..2 * n).map(|i| src.window(i).0).collect();
+        assert!(!seen.contains(&2) && !seen.contains(&5), "{seen:?}");
+        assert_eq!(seen.into_iter().collect::<Vec<_>>(), split.train_episodes);
+        assert!(src.heldout_windows().iter().all(|w| [2, 5].contains(&w.0)));
+        assert!(src.spread_windows(4).iter().all(|w| [2, 5].contains(&w.0)));
     }
 }
