@@ -145,7 +145,7 @@ pub fn bar_chart(
             hi = hi.max(*x);
         }
     }
-    let hi = if hi > 0.0 { hi * 1.15 } else { 1.0 };
+    let hi = if hi > 0.0 { hi * 1.3 } else { 1.0 }; // headroom for the legend
     register_font();
     let (w, h) = SIZE;
     let mut buf = vec![0u8; (w * h * 3) as usize];

@@ -61,6 +61,14 @@ pub struct EvalArgs {
     /// VAE weights overriding every policy.json's path.
     #[arg(long)]
     pub vae: Option<PathBuf>,
+    /// Embed instructions on the fly with this umT5 encoder (directory with the weights and
+    /// tokenizer.json) instead of each run's text source: for paraphrases a umT5 cache lacks.
+    #[arg(long)]
+    pub text_encoder: Option<PathBuf>,
+    /// The tokenizer of --text-encoder (`tokenizer.json` or its folder; default: beside the
+    /// weights).
+    #[arg(long, requires = "text_encoder")]
+    pub tokenizer: Option<PathBuf>,
     /// `cpu`, `cuda`, `cuda:N`, `metal`.
     #[arg(long, default_value = "cpu")]
     pub device: String,
@@ -214,7 +222,8 @@ pub fn run(args: EvalArgs) -> anyhow::Result<()> {
     let opts = PolicyOptions {
         vae: args.vae.clone(),
         steps: args.steps,
-        ..Default::default()
+        text_encoder: args.text_encoder.clone(),
+        text_tokenizer: args.tokenizer.clone(),
     };
     std::fs::create_dir_all(&args.out).with_context(|| format!("--out {}", args.out.display()))?;
     let conds = conditions(&suite);

@@ -209,9 +209,12 @@ impl<'a> Evaluator<'a> {
         };
         std::fs::create_dir_all(&self.cells_dir)
             .with_context(|| self.cells_dir.display().to_string())?;
-        crate::util::atomic_write(&path, serde_json::to_string_pretty(&cell)?.as_bytes())
+        let text = serde_json::to_string_pretty(&cell)?;
+        crate::util::atomic_write(&path, text.as_bytes())
             .with_context(|| path.display().to_string())?;
-        Ok((cell, true))
+        // the numbers as a later run reads them back (serde_json's float parsing may differ
+        // from the computed value in the last bit): a resumed eval reports the same numbers
+        Ok((serde_json::from_str(&text)?, true))
     }
 
     /// The errors of every window under one perturbation (None: InD) at `severity`.
