@@ -14,6 +14,8 @@ deps:
 	# typing_extensions without declaring it, and needs numpy < 2).
 	test -x .venv-serve/bin/python || python3 -m venv .venv-serve
 	.venv-serve/bin/python -m pip install -q "openpi-client==0.1.2" "numpy<2" typing_extensions
+	# The TensorBoard event-file test's reader: the `tensorboard` package's EventAccumulator.
+	.venv-serve/bin/python -m pip install -q "tensorboard==2.20.0"
 
 ## Formatting, clippy with warnings as errors, then every test.
 test: lint

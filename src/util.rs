@@ -250,8 +250,10 @@ impl Progress {
         self
     }
 
-    /// Print a message without breaking the bar (suppressed only in `None` mode).
+    /// Print a message without breaking the bar (suppressed only in `None` mode); it is
+    /// recorded in the [`tee`] capture in every mode.
     pub fn println(&self, msg: &str) {
+        tee(msg);
         match (&self.bar, self.mode) {
             (Some(bar), _) => bar.println(msg),
             (None, ProgressMode::None) => {}
@@ -266,7 +268,9 @@ impl Progress {
             bar.inc(n);
         } else if self.mode == ProgressMode::Lines && self.last_line.elapsed() >= self.interval {
             self.last_line = Instant::now();
-            eprintln!("{}", self.line());
+            let l = self.line();
+            eprintln!("{l}");
+            tee(&l);
         }
     }
 
@@ -335,8 +339,136 @@ pub fn parse_device_from(name: &str, origin: &str) -> anyhow::Result<candle_core
     }
 }
 
+/// A copy of what a command prints, for a run directory's `train.log`: [`tee_start`] begins
+/// capturing (lines are held in memory until the file exists, so a refused start writes no
+/// file), [`tee_attach`] opens the log (appending: a resumed run adds to it) and writes what was
+/// held, [`tee`] records one line with its UTC time. Without `tee_start` nothing is recorded.
+static TEE: std::sync::Mutex<Option<TeeState>> = std::sync::Mutex::new(None);
+
+struct TeeState {
+    pending: Vec<String>,
+    file: Option<fs::File>,
+}
+
+/// Begin capturing printed lines (see [`tee`]).
+pub fn tee_start() {
+    if let Ok(mut t) = TEE.lock() {
+        *t = Some(TeeState {
+            pending: vec![],
+            file: None,
+        });
+    }
+}
+
+/// Write captured lines to `path` from now on (appending); the lines held so far go first. A
+/// no-op when capturing was not started or a file is already attached.
+pub fn tee_attach(path: &Path) -> io::Result<()> {
+    let Ok(mut guard) = TEE.lock() else {
+        return Ok(());
+    };
+    let Some(t) = guard.as_mut() else {
+        return Ok(());
+    };
+    if t.file.is_some() {
+        return Ok(());
+    }
+    let mut f = fs::OpenOptions::new()
+        .create(true)
+        .append(true)
+        .open(path)?;
+    for l in t.pending.drain(..) {
+        f.write_all(l.as_bytes())?;
+    }
+    f.flush()?;
+    t.file = Some(f);
+    Ok(())
+}
+
+/// Stop capturing (the file is closed).
+pub fn tee_stop() {
+    if let Ok(mut t) = TEE.lock() {
+        *t = None;
+    }
+}
+
+/// Record `msg` (one or more lines) in the capture, each line prefixed with the UTC time
+/// (`2026-12-17T09:41:07Z`). Written and flushed at once when a file is attached, so a killed
+/// run keeps every line; a write error is ignored (the console still has the line).
+pub fn tee(msg: &str) {
+    let Ok(mut guard) = TEE.lock() else {
+        return;
+    };
+    let Some(t) = guard.as_mut() else {
+        return;
+    };
+    let now = utc_timestamp(
+        std::time::SystemTime::now()
+            .duration_since(std::time::UNIX_EPOCH)
+            .map_or(0, |d| d.as_secs()),
+    );
+    let mut s = String::new();
+    for l in msg.lines() {
+        s.push_str(&format!("{now} {l}\n"));
+    }
+    match &mut t.file {
+        Some(f) => {
+            let _ = f.write_all(s.as_bytes()).and_then(|_| f.flush());
+        }
+        None => t.pending.push(s),
+    }
+}
+
+/// `secs` since the Unix epoch as `YYYY-MM-DDTHH:MM:SSZ` (proleptic Gregorian, UTC).
+pub fn utc_timestamp(secs: u64) -> String {
+    let days = (secs / 86_400) as i64;
+    let rem = secs % 86_400;
+    // civil-from-days (H. Hinnant)
+    let z = days + 719_468;
+    let era = z.div_euclid(146_097);
+    let doe = z.rem_euclid(146_097);
+    let yoe = (doe - doe / 1460 + doe / 36_524 - doe / 146_096) / 365;
+    let doy = doe - (365 * yoe + yoe / 4 - yoe / 100);
+    let mp = (5 * doy + 2) / 153;
+    let d = doy - (153 * mp + 2) / 5 + 1;
+    let m = if mp < 10 { mp + 3 } else { mp - 9 };
+    let y = yoe + era * 400 + i64::from(m <= 2);
+    format!(
+        "{y:04}-{m:02}-{d:02}T{:02}:{:02}:{:02}Z",
+        rem / 3600,
+        rem % 3600 / 60,
+        rem % 60
+    )
+}
+
+/// `eprintln!` that also records the line in the [`tee`] capture (`train.log`).
+#[macro_export]
+macro_rules! say {
+    ($($arg:tt)*) => {{
+        let s = format!($($arg)*);
+        eprintln!("{s}");
+        $crate::util::tee(&s);
+    }};
+}
+
+/// `println!` that also records the line in the [`tee`] capture (`train.log`).
+#[macro_export]
+macro_rules! say_out {
+    ($($arg:tt)*) => {{
+        let s = format!($($arg)*);
+        println!("{s}");
+        $crate::util::tee(&s);
+    }};
+}
+
 #[cfg(test)]
 mod tests {
+    #[test]
+    fn utc_timestamps_are_the_civil_dates() {
+        assert_eq!(utc_timestamp(0), "1970-01-01T00:00:00Z");
+        assert_eq!(utc_timestamp(951_782_400), "2000-02-29T00:00:00Z");
+        assert_eq!(utc_timestamp(1_797_500_000), "2026-12-17T09:33:20Z");
+    }
+
     use super::*;
 
     #[test]

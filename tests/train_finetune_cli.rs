@@ -175,3 +175,119 @@ fn data_stats_from_a_reference_file_replace_the_dataset_statistics() {
     );
     assert!(!run2.exists());
 }
+
+/// The TensorBoard event files as `tensorboard`'s own reader (EventAccumulator, from
+/// `.venv-serve`, installed by `make deps`) sees them: `{tag: [[step, value], ...]}`.
+fn tensorboard_scalars(dir: &Path) -> serde_json::Value {
+    let py = Path::new(env!("CARGO_MANIFEST_DIR")).join(".venv-serve/bin/python");
+    assert!(
+        py.exists(),
+        "{} is missing: run `make deps` (it installs the tensorboard package)",
+        py.display()
+    );
+    let script = r#"
+import json, sys
+from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+acc = EventAccumulator(sys.argv[1], size_guidance={"scalars": 0})
+acc.Reload()
+print(json.dumps({t: [[e.step, e.value] for e in acc.Scalars(t)] for t in acc.Tags()["scalars"]}))
+"#;
+    let o = std::process::Command::new(py)
+        .args(["-c", script])
+        .arg(dir)
+        .output()
+        .unwrap();
+    assert!(
+        o.status.success(),
+        "tensorboard reader: {}",
+        String::from_utf8_lossy(&o.stderr)
+    );
+    serde_json::from_slice(&o.stdout).unwrap()
+}
+
+#[test]
+fn a_run_records_timestamps_a_log_tensorboard_events_and_a_drawn_loss_curve() {
+    let tmp = tempfile::tempdir().unwrap();
+    let tg = tmp.path().join("targets");
+    common::extract_tiny_targets(&tg);
+    let run = tmp.path().join("run");
+    let t0 = std::time::SystemTime::now()
+        .duration_since(std::time::UNIX_EPOCH)
+        .unwrap()
+        .as_secs_f64();
+    let sets = [
+        "train.tensorboard=true",
+        "train.eval_every=2",
+        "train.eval_samples=2",
+    ];
+    let mut extra: Vec<&str> = sets.iter().flat_map(|s| ["--set", *s]).collect();
+    extra.extend(["--stop-after", "2"]);
+    common::ok(&finetune(&tg, &run, &extra), "finetune --stop-after 2");
+    extra.truncate(extra.len() - 2);
+    extra.push("--resume");
+    common::ok(&finetune(&tg, &run, &extra), "finetune --resume");
+    let t1 = std::time::SystemTime::now()
+        .duration_since(std::time::UNIX_EPOCH)
+        .unwrap()
+        .as_secs_f64();
+
+    // metrics.jsonl: every line has its wall-clock time, in order
+    let lines: Vec<serde_json::Value> = std::fs::read_to_string(run.join("metrics.jsonl"))
+        .unwrap()
+        .lines()
+        .map(|l| serde_json::from_str(l).unwrap())
+        .collect();
+    let times: Vec<f64> = lines.iter().map(|l| l["time"].as_f64().unwrap()).collect();
+    assert!(times.iter().all(|t| (t0..=t1).contains(t)), "{times:?}");
+    assert!(times.windows(2).all(|w| w[0] <= w[1]), "{times:?}");
+    let train: Vec<&serde_json::Value> = lines.iter().filter(|l| l["kind"].is_null()).collect();
+    let evals: Vec<&serde_json::Value> = lines.iter().filter(|l| l["kind"] == "eval").collect();
+    assert_eq!(train.len(), 4);
+    assert_eq!(evals.len(), 2);
+
+    // train.log: both processes' command lines, every step line and checkpoint, UTC times
+    let log = std::fs::read_to_string(run.join("train.log")).unwrap();
+    assert_eq!(log.matches("$ ").count(), 2, "{log}");
+    assert!(log.contains("--resume"), "{log}");
+    for s in 1..=4 {
+        assert!(log.contains(&format!(" step:{s} loss:")), "step {s}: {log}");
+    }
+    assert!(
+        log.contains("saved ") && log.contains("eval step:4 "),
+        "{log}"
+    );
+    for l in log.lines() {
+        let (ts, _) = l.split_once(' ').unwrap();
+        assert!(
+            ts.len() == 20 && ts.ends_with('Z') && ts.as_bytes()[10] == b'T',
+            "{l}"
+        );
+    }
+
+    // tensorboard: one event file per process, read by tensorboard's own reader; the values
+    // are metrics.jsonl's (as f32)
+    let tb = run.join("tensorboard");
+    let files: Vec<_> = std::fs::read_dir(&tb).unwrap().collect();
+    assert_eq!(files.len(), 2, "{files:?}");
+    let sc = tensorboard_scalars(&tb);
+    for (key, tag, src) in [
+        ("loss", "train/loss", &train),
+        ("loss_align", "train/loss_align", &train),
+        ("lr", "train/lr", &train),
+        ("eval_action_mse", "eval/eval_action_mse", &evals),
+    ] {
+        let got = sc[tag].as_array().unwrap_or_else(|| panic!("{tag}: {sc}"));
+        assert_eq!(got.len(), src.len(), "{tag}: {got:?}");
+        for (g, m) in got.iter().zip(src.iter()) {
+            assert_eq!(g[0].as_u64(), m["step"].as_u64(), "{tag}");
+            let want = m[key].as_f64().unwrap() as f32;
+            assert_eq!(g[1].as_f64().unwrap() as f32, want, "{tag}");
+        }
+    }
+
+    // loss_curve.png: a plotters chart (title, axes, legend), not the old bare lines
+    let img = image::open(run.join("loss_curve.png")).unwrap().to_rgb8();
+    assert_eq!(img.dimensions(), (1000, 560));
+    let colours: std::collections::HashSet<[u8; 3]> = img.pixels().map(|p| p.0).collect();
+    assert!(colours.len() > 20, "{} colours", colours.len());
+}

@@ -77,6 +77,23 @@ pub fn resolved_config(args: &FinetuneArgs) -> anyhow::Result<FinetuneConfig> {
 
 /// Run the command.
 pub fn run(args: FinetuneArgs) -> anyhow::Result<()> {
+    // everything printed from here on goes to RUN/train.log too, once the run dir exists
+    crate::util::tee_start();
+    let argv: Vec<String> = std::env::args().collect();
+    crate::util::tee(&format!(
+        "$ {} (robust-wam {})",
+        argv.join(" "),
+        super::VERSION
+    ));
+    let r = run_inner(args);
+    if let Err(e) = &r {
+        crate::util::tee(&format!("error: {e:#}"));
+    }
+    crate::util::tee_stop();
+    r
+}
+
+fn run_inner(args: FinetuneArgs) -> anyhow::Result<()> {
     let mut cfg = resolved_config(&args)?;
     if args.print_config {
         print!("{}", cfg.to_yaml());
@@ -164,7 +181,7 @@ pub fn run(args: FinetuneArgs) -> anyhow::Result<()> {
         let changes = crate::train::compat::check(&saved, &cfg, &allow, &saved_path)
             .map_err(anyhow::Error::msg)?;
         for c in &changes {
-            eprintln!("resume: {} changes from {} to {}", c.key, c.was, c.now);
+            crate::say!("resume: {} changes from {} to {}", c.key, c.was, c.now);
         }
         let state = crate::train::run::read_state(dir)?;
         ck_steps = state.schedule.2;
@@ -180,13 +197,13 @@ pub fn run(args: FinetuneArgs) -> anyhow::Result<()> {
                     cfg.train.steps
                 ),
             };
-            eprintln!(
+            crate::say!(
                 "nothing to do: {} is at step {}; {why}",
                 dir.display(),
                 state.step
             );
-            println!("run: {}", run.root().display());
-            println!(
+            crate::say_out!("run: {}", run.root().display());
+            crate::say_out!(
                 "last checkpoint: {}",
                 run.root().join("checkpoints/last").display()
             );
@@ -249,9 +266,34 @@ pub fn run(args: FinetuneArgs) -> anyhow::Result<()> {
         seed: cfg.train.seed,
     };
     let text = spec.text.clone();
-    let mut inner = LeRobotSource::new(ds, targets, cfg.robust.clone(), vae, spec, device)?;
+    let split = cfg
+        .data
+        .split
+        .as_ref()
+        .map(|s| {
+            let eps: Vec<usize> = ds.episodes().iter().map(|e| e.index).collect();
+            s.resolve(&eps)
+        })
+        .transpose()?;
+    if let Some(s) = &split {
+        crate::say!(
+            "data.split: {} training episodes, {} held out {:?} (never a training window)",
+            s.train_episodes.len(),
+            s.eval_episodes.len(),
+            s.eval_episodes
+        );
+    }
+    let mut inner = LeRobotSource::with_split(
+        ds,
+        targets,
+        cfg.robust.clone(),
+        vae,
+        spec,
+        device,
+        split.as_ref(),
+    )?;
     if let Some((a, s)) = given_stats {
-        eprintln!(
+        crate::say!(
             "normalisation statistics from {} (data.stats)",
             cfg.data
                 .stats
@@ -261,7 +303,7 @@ pub fn run(args: FinetuneArgs) -> anyhow::Result<()> {
         inner.set_stats(a, s)?;
     }
     if cfg.robust.num_queries() > 0 && facts.target_stride > 1 {
-        eprintln!(
+        crate::say!(
             "targets stored every {s} frames (extract-targets --frame-stride {s}): windows start \
              at stored frames only, {} windows per epoch (--frame-stride 1 gives every frame)",
             inner.num_windows(),
@@ -277,6 +319,7 @@ pub fn run(args: FinetuneArgs) -> anyhow::Result<()> {
         vae_path,
         vae_cfg,
     );
+    let pspec = crate::policy::PolicySpec { split, ..pspec };
     let eval = (cfg.train.eval_every > 0)
         .then(|| eval_hook(&mut inner, cfg.train.eval_samples, cfg.train.seed, &model))
         .transpose()?;
@@ -292,7 +335,11 @@ pub fn run(args: FinetuneArgs) -> anyhow::Result<()> {
     if let Some(f) = eval {
         t.eval = Some((cfg.train.eval_every, f));
     }
-    eprintln!(
+    t.tracking = crate::train::trainer::Tracking {
+        tensorboard: cfg.train.tensorboard,
+        loss_curve_log_y: cfg.train.loss_curve_log_y,
+    };
+    crate::say!(
         "finetune {}: {} ({}), K = {}, λ_align = {}, steps {}..{}, run dir {}",
         cfg.name,
         model.family(),
@@ -307,13 +354,13 @@ pub fn run(args: FinetuneArgs) -> anyhow::Result<()> {
         root.display()
     );
     t.fit(&mut src)?;
-    println!("run: {}", root.display());
-    println!(
+    crate::say_out!("run: {}", root.display());
+    crate::say_out!(
         "last checkpoint: {}",
         root.join("checkpoints/last").display()
     );
-    println!("metrics: {}", root.join("metrics.jsonl").display());
-    println!("loss curve: {}", root.join("loss_curve.png").display());
+    crate::say_out!("metrics: {}", root.join("metrics.jsonl").display());
+    crate::say_out!("loss curve: {}", root.join("loss_curve.png").display());
     Ok(())
 }
 
@@ -487,5 +534,6 @@ pub fn policy_spec(
         },
         vae_config,
         dataset: absolute_or_id(&cfg.data.dataset),
+        split: None,
     }
 }

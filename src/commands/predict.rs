@@ -11,6 +11,7 @@ use anyhow::{bail, Context};
 use clap::Args;
 
 use super::PolicyLocation;
+use crate::data::LeRobotDataset;
 use crate::policy::{read_model_config, Policy, PolicyInput, PolicyOptions, PolicyOutput};
 use crate::train::config::FinetuneConfig;
 use crate::train::data::MinMax;
@@ -82,27 +83,12 @@ impl PolicySource {
 impl PolicyArgs {
     /// The loading overrides (`--vae` and `--text-encoder` hub ids are resolved here).
     pub fn options(&self) -> anyhow::Result<PolicyOptions> {
-        let opts = crate::hub::HubOptions::from_env();
-        let vae = self
-            .vae
-            .as_deref()
-            .map(|v| {
-                crate::hub::resolve_weights_file("--vae", v, crate::policy::VAE_FILE_NAMES, &opts)
-            })
-            .transpose()?;
-        let (text_encoder, hub_tokenizer) = match &self.text_encoder {
-            Some(t) => {
-                let (p, tok) = super::encode_text::resolve_encoder(t, self.tokenizer.is_none())?;
-                (Some(p), tok)
-            }
-            None => (None, None),
-        };
-        Ok(PolicyOptions {
-            vae,
-            text_encoder,
-            text_tokenizer: self.tokenizer.clone().or(hub_tokenizer),
-            steps: self.steps,
-        })
+        policy_options(
+            self.vae.as_deref(),
+            self.text_encoder.as_deref(),
+            self.tokenizer.as_deref(),
+            self.steps,
+        )
     }
 
     /// Where the policy comes from (a `--checkpoint` is located, hub ids resolved).
@@ -114,10 +100,38 @@ impl PolicyArgs {
             }
             (None, Some(cfg)) => Ok(PolicySource::Config(cfg.clone())),
             (None, None) => bail!(
-                "pass --checkpoint (an export, RUN/checkpoints/last, a run directory or a repo                  id) or --config CONFIG.yaml"
+                "pass --checkpoint (an export, RUN/checkpoints/last, a run directory or a repo \
+                 id) or --config CONFIG.yaml"
             ),
         }
     }
+}
+
+/// The loading overrides of `--vae`, `--text-encoder`, `--tokenizer` and `--steps` (shared by
+/// `predict`, `serve` and `eval`); hub ids are resolved here.
+pub fn policy_options(
+    vae: Option<&str>,
+    text_encoder: Option<&str>,
+    tokenizer: Option<&Path>,
+    steps: Option<usize>,
+) -> anyhow::Result<PolicyOptions> {
+    let opts = crate::hub::HubOptions::from_env();
+    let vae = vae
+        .map(|v| crate::hub::resolve_weights_file("--vae", v, crate::policy::VAE_FILE_NAMES, &opts))
+        .transpose()?;
+    let (text_encoder, hub_tokenizer) = match text_encoder {
+        Some(t) => {
+            let (p, tok) = super::encode_text::resolve_encoder(t, tokenizer.is_none())?;
+            (Some(p), tok)
+        }
+        None => (None, None),
+    };
+    Ok(PolicyOptions {
+        vae,
+        text_encoder,
+        text_tokenizer: tokenizer.map(Path::to_path_buf).or(hub_tokenizer),
+        steps,
+    })
 }
 
 /// Load the policy `src` names (an export, a training checkpoint exported in memory, or a
@@ -231,6 +245,63 @@ pub fn policy_from_config(
     )?)
 }
 
+/// One dataset frame as a policy sees it: the images of the policy's cameras, the raw proprio
+/// row, the episode's task, and the ground-truth actions `t .. t+L−1` (raw, each index past
+/// the episode's end clamped to its last frame; `valid_steps` of them are inside the episode).
+#[derive(Debug, Clone)]
+pub struct DatasetFrame {
+    /// One image per camera of the policy.
+    pub images: BTreeMap<String, image::RgbImage>,
+    /// The raw proprio row.
+    pub state: Vec<f32>,
+    /// The episode's (first) task string.
+    pub task: String,
+    /// `[L, a]` row-major raw actions, clamped at the episode's end.
+    pub actions: Vec<f32>,
+    /// Action steps inside the episode (`min(L, len − t)`).
+    pub valid_steps: usize,
+}
+
+/// Read frame `frame` of episode `episode` for `policy` (`predict`'s dataset mode, `eval`'s
+/// windows); errors name the episode and frame.
+pub fn dataset_frame(
+    policy: &Policy,
+    ds: &LeRobotDataset,
+    episode: usize,
+    frame: usize,
+) -> anyhow::Result<DatasetFrame> {
+    let ep = ds.episode(episode)?.clone();
+    if frame >= ep.length {
+        bail!(
+            "--frame {frame}: episode {episode} has {} frames (0..{})",
+            ep.length,
+            ep.length - 1
+        );
+    }
+    let mut images = BTreeMap::new();
+    for cam in policy.cameras() {
+        let mut f = ds.frames(episode, cam, &[frame])?;
+        images.insert(cam.clone(), f.remove(0));
+    }
+    let spec = policy.spec();
+    let (s, sd) = ds.column_f32(episode, &spec.state_key)?;
+    let state = s[frame * sd..(frame + 1) * sd].to_vec();
+    let (a, ad) = ds.column_f32(episode, &spec.action_key)?;
+    let actions = (0..policy.horizon())
+        .flat_map(|i| {
+            let f = (frame + i).min(ep.length - 1);
+            a[f * ad..(f + 1) * ad].to_vec()
+        })
+        .collect();
+    Ok(DatasetFrame {
+        images,
+        state,
+        task: ep.tasks.first().cloned().unwrap_or_default(),
+        actions,
+        valid_steps: policy.horizon().min(ep.length - frame),
+    })
+}
+
 /// The observation from a dataset frame, and the ground-truth actions `t .. t+L−1` (clamped to
 /// the episode end).
 fn dataset_input(
@@ -252,34 +323,10 @@ fn dataset_input(
             super::open_dataset("--dataset (the policy's dataset)", d, None)?
         }
     };
-    let ep = ds.episode(args.episode)?.clone();
-    if args.frame >= ep.length {
-        bail!(
-            "--frame {}: episode {} has {} frames (0..{})",
-            args.frame,
-            args.episode,
-            ep.length,
-            ep.length - 1
-        );
-    }
-    let mut images = BTreeMap::new();
-    for cam in policy.cameras() {
-        let mut f = ds.frames(args.episode, cam, &[args.frame])?;
-        images.insert(cam.clone(), f.remove(0));
-    }
-    let spec = policy.spec();
-    let (s, sd) = ds.column_f32(args.episode, &spec.state_key)?;
-    let state = s[args.frame * sd..(args.frame + 1) * sd].to_vec();
-    let (a, ad) = ds.column_f32(args.episode, &spec.action_key)?;
-    let gt = (0..policy.horizon())
-        .flat_map(|i| {
-            let f = (args.frame + i).min(ep.length - 1);
-            a[f * ad..(f + 1) * ad].to_vec()
-        })
-        .collect();
+    let f = dataset_frame(policy, &ds, args.episode, args.frame)?;
     let prompt = match &args.prompt {
         Some(p) => p.clone(),
-        None => ep.tasks.first().cloned().unwrap_or_default(),
+        None => f.task,
     };
     let what = format!(
         "{} episode {} frame {}",
@@ -289,12 +336,12 @@ fn dataset_input(
     );
     Ok((
         PolicyInput {
-            images,
-            state,
+            images: f.images,
+            state: f.state,
             prompt,
             seed: args.policy.seed,
         },
-        gt,
+        f.actions,
         what,
     ))
 }

@@ -169,6 +169,10 @@ pub struct PolicySpec {
     /// absolute path in a run's own `policy.json`, or (an export of a local dataset) only the
     /// dataset directory's name.
     pub dataset: PathBuf,
+    /// The run's held-out split (`data.split`), when it had one: `eval` defaults to its
+    /// `eval_episodes`, and the statistics come from its `train_episodes` only.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub split: Option<crate::train::config::Split>,
 }
 
 impl PolicySpec {

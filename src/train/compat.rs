@@ -22,7 +22,13 @@ pub const SAFE_KEYS: &[&str] = &[
 ];
 
 /// Keys never compared: cosmetic, or without effect on any number.
-pub const IGNORED_KEYS: &[&str] = &["name", "data.prefetch", "train.output_dir"];
+pub const IGNORED_KEYS: &[&str] = &[
+    "name",
+    "data.prefetch",
+    "train.output_dir",
+    "train.tensorboard",
+    "train.loss_curve_log_y",
+];
 
 /// Keys holding paths: equal when they name the same file (compared made absolute).
 const PATH_KEYS: &[&str] = &[
@@ -192,11 +198,11 @@ pub fn check(
 mod tests {
     use super::*;
 
-    const TINY: &str = include_str!("../../configs/robust_tiny.yaml");
-
+    /// configs/robust_tiny.yaml as `finetune` reads it (its paths resolved against configs/).
     fn tiny(over: &[&str]) -> FinetuneConfig {
         let o: Vec<String> = over.iter().map(|s| s.to_string()).collect();
-        FinetuneConfig::from_yaml(TINY, &o, "robust_tiny.yaml").unwrap()
+        let p = Path::new(env!("CARGO_MANIFEST_DIR")).join("configs/robust_tiny.yaml");
+        FinetuneConfig::load(&p, &o).unwrap()
     }
 
     #[test]
@@ -212,7 +218,10 @@ mod tests {
             .unwrap()
             .is_empty());
         // the same file under another spelling
-        let c = tiny(&["data.dataset=./tests/fixtures/datasets/mw-v30-image"]);
+        let c = tiny(&[&format!(
+            "data.dataset={}/./tests/fixtures/datasets/mw-v30-image",
+            env!("CARGO_MANIFEST_DIR")
+        )]);
         assert!(changes(&a, &c).is_empty());
     }
 

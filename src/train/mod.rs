@@ -8,6 +8,7 @@ pub mod optim;
 pub mod plot;
 pub mod prefetch;
 pub mod run;
+pub mod tensorboard;
 pub mod trainer;
 
 /// Errors of a training run.

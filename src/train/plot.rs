@@ -1,98 +1,91 @@
-//! `loss_curve.png`: the run's loss curves (total, video, action, λ-free align) from
-//! `metrics.jsonl`, drawn with the `image` crate on a shared linear y axis.
-
-use image::{Rgb, RgbImage};
+//! `loss_curve.png`: the run's curves from `metrics.jsonl` — total, video, action and the
+//! λ-free align loss per training step, and the evaluation's `eval_action_mse` /
+//! `eval_action_mse_first` at its steps — drawn with [`crate::plot::line_chart`] (title, axes
+//! with ticks and labels, legend; log y axis by default, `train.loss_curve_log_y: false` for a
+//! linear one).
 
 use super::run::RunDir;
 use super::TrainError;
 
-const W: u32 = 800;
-const H: u32 = 400;
-const PAD: u32 = 30;
-
-/// The curves drawn, with their colours: total (black), video (blue), action (red),
-/// align (green).
-pub const CURVES: &[(&str, [u8; 3])] = &[
-    ("loss", [0, 0, 0]),
-    ("loss_video", [30, 90, 220]),
-    ("loss_action", [220, 40, 40]),
-    ("loss_align", [20, 160, 60]),
-    ("eval_action_mse", [230, 140, 0]),
+/// The curves drawn: `(metrics.jsonl key, legend name, from eval lines)`.
+pub const CURVES: &[(&str, &str, bool)] = &[
+    ("loss", "total loss", false),
+    ("loss_video", "video loss (λ-weighted)", false),
+    ("loss_action", "action loss (λ-weighted)", false),
+    ("loss_align", "align loss L_align (λ-free)", false),
+    ("eval_action_mse", "eval action MSE", true),
+    ("eval_action_mse_first", "eval first-step MSE", true),
 ];
 
-/// Draw the curves of `metrics` (objects with `step` and the [`CURVES`] keys).
-pub fn render(metrics: &[serde_json::Value]) -> RgbImage {
-    let mut img = RgbImage::from_pixel(W, H, Rgb([255, 255, 255]));
-    let pts: Vec<(f64, Vec<Option<f64>>)> = metrics
+/// The series of `metrics` (objects with `step`; eval lines have `"kind": "eval"`): one per
+/// [`CURVES`] entry that has a point. On a log axis, points ≤ 0 are left out (the baseline's
+/// align loss is 0), and a series without a point left is dropped.
+pub fn series(metrics: &[serde_json::Value], log_y: bool) -> Vec<(String, Vec<(f64, f64)>)> {
+    CURVES
         .iter()
-        .filter_map(|m| {
-            let s = m["step"].as_f64()?;
-            Some((s, CURVES.iter().map(|(k, _)| m[*k].as_f64()).collect()))
+        .filter_map(|(key, name, eval)| {
+            let pts: Vec<(f64, f64)> = metrics
+                .iter()
+                .filter(|m| (m["kind"].as_str() == Some("eval")) == *eval)
+                .filter_map(|m| Some((m["step"].as_f64()?, m[*key].as_f64()?)))
+                .filter(|(_, v)| v.is_finite() && (!log_y || *v > 0.0))
+                .collect();
+            (!pts.is_empty()).then(|| (name.to_string(), pts))
         })
-        .collect();
-    // axes
-    for x in PAD..W - PAD {
-        img.put_pixel(x, H - PAD, Rgb([120, 120, 120]));
-    }
-    for y in PAD..H - PAD {
-        img.put_pixel(PAD, y, Rgb([120, 120, 120]));
-    }
-    if pts.is_empty() {
-        return img;
-    }
-    let (smin, smax) = (pts[0].0, pts[pts.len() - 1].0.max(pts[0].0 + 1.0));
-    let vals = pts.iter().flat_map(|(_, v)| v.iter().flatten().copied());
-    let (mut lo, mut hi) = (f64::INFINITY, f64::NEG_INFINITY);
-    for v in vals.filter(|v| v.is_finite()) {
-        lo = lo.min(v);
-        hi = hi.max(v);
-    }
-    if !lo.is_finite() {
-        return img;
-    }
-    lo = lo.min(0.0);
-    if hi <= lo {
-        hi = lo + 1.0;
-    }
-    let px = |s: f64| PAD as f64 + (s - smin) / (smax - smin) * (W - 2 * PAD) as f64;
-    let py = |v: f64| (H - PAD) as f64 - (v - lo) / (hi - lo) * (H - 2 * PAD) as f64;
-    for (c, (_, rgb)) in CURVES.iter().enumerate() {
-        let mut prev: Option<(f64, f64)> = None;
-        for (s, v) in &pts {
-            let Some(v) = v[c].filter(|v| v.is_finite()) else {
-                continue;
-            };
-            let p = (px(*s), py(v));
-            let a = prev.unwrap_or(p);
-            let n = ((p.0 - a.0).abs().max((p.1 - a.1).abs()).ceil() as usize).max(1);
-            for i in 0..=n {
-                let t = i as f64 / n as f64;
-                let (x, y) = (a.0 + (p.0 - a.0) * t, a.1 + (p.1 - a.1) * t);
-                for dy in 0..2 {
-                    let (xi, yi) = (x.round() as u32, y.round() as u32 + dy);
-                    if xi < W && yi < H {
-                        img.put_pixel(xi, yi, Rgb(*rgb));
-                    }
-                }
-            }
-            prev = Some(p);
-        }
-    }
-    img
+        .collect()
 }
 
-/// Write `RUN/loss_curve.png` from `RUN/metrics.jsonl` (atomically).
-pub fn write_loss_curve(run: &RunDir) -> Result<(), TrainError> {
-    let img = render(&run.read_metrics());
+/// Write `RUN/loss_curve.png` from `RUN/metrics.jsonl` (atomically); no file while nothing is
+/// logged yet.
+pub fn write_loss_curve(run: &RunDir, log_y: bool) -> Result<(), TrainError> {
+    let s = series(&run.read_metrics(), log_y);
+    if s.is_empty() {
+        return Ok(());
+    }
     let path = run.root().join("loss_curve.png");
-    let mut bytes = Vec::new();
-    img.write_to(
-        &mut std::io::Cursor::new(&mut bytes),
-        image::ImageFormat::Png,
+    let name = run
+        .root()
+        .file_name()
+        .map_or_else(String::new, |n| n.to_string_lossy().into_owned());
+    crate::plot::line_chart(
+        &path,
+        &format!("{name}: training losses"),
+        "optimiser step",
+        if log_y { "loss (log scale)" } else { "loss" },
+        &s,
+        log_y,
     )
-    .map_err(|e| TrainError::Data(format!("encoding {}: {e}", path.display())))?;
-    crate::util::atomic_write(&path, &bytes).map_err(|source| TrainError::Io {
-        path: path.display().to_string(),
-        source,
-    })
+    .map_err(|e| TrainError::Data(e.to_string()))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn series_split_training_and_eval_lines_and_drop_zeros_on_a_log_axis() {
+        let m: Vec<serde_json::Value> = vec![
+            serde_json::json!({"step": 1, "loss": 2.0, "loss_video": 1.0, "loss_action": 1.0, "loss_align": 0.0}),
+            serde_json::json!({"step": 2, "loss": 1.5, "loss_video": 0.8, "loss_action": 0.7, "loss_align": 0.0}),
+            serde_json::json!({"step": 2, "kind": "eval", "eval_action_mse": 0.3, "eval_action_mse_first": 0.1}),
+        ];
+        let s = series(&m, true);
+        let names: Vec<&str> = s.iter().map(|(n, _)| n.as_str()).collect();
+        assert_eq!(
+            names,
+            [
+                "total loss",
+                "video loss (λ-weighted)",
+                "action loss (λ-weighted)",
+                "eval action MSE",
+                "eval first-step MSE"
+            ]
+        );
+        assert_eq!(s[0].1, [(1.0, 2.0), (2.0, 1.5)]);
+        assert_eq!(s[3].1, [(2.0, 0.3)]);
+        // a linear axis keeps the zero align loss
+        assert!(series(&m, false)
+            .iter()
+            .any(|(n, p)| n.starts_with("align") && p.len() == 2));
+    }
 }

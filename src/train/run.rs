@@ -3,8 +3,10 @@
 //! ```text
 //! RUN/
 //!   config.yaml                  the resolved config, written before training starts
-//!   metrics.jsonl                one JSON object per logged step
+//!   metrics.jsonl                one JSON object per logged step (with its wall-clock `time`)
 //!   loss_curve.png               the loss curves, redrawn at each checkpoint
+//!   train.log                    everything `finetune` printed, with UTC times (appended on resume)
+//!   tensorboard/                 TensorBoard event files (`train.tensorboard: true`)
 //!   checkpoints/
 //!     000006/
 //!       model.safetensors        the WAM's trainable tensors (its own key names) + robust_wam.*
@@ -130,6 +132,9 @@ impl RunDir {
         }
         fs::create_dir_all(self.root.join("checkpoints")).map_err(io_err(&self.root))?;
         self.created.store(true, SeqCst);
+        // what the command printed so far, and from now on (when it captures: `finetune`)
+        let log = self.root.join("train.log");
+        crate::util::tee_attach(&log).map_err(io_err(&log))?;
         Ok(())
     }
 
@@ -151,9 +156,16 @@ impl RunDir {
     }
 
     /// Append one JSON line to `metrics.jsonl`.
+    /// An object without a `time` gets one: the wall-clock time of the write, in seconds since
+    /// the Unix epoch (as TensorBoard's `wall_time`).
     pub fn append_metrics(&self, line: &serde_json::Value) -> Result<(), TrainError> {
         use std::io::Write;
         self.create()?;
+        let mut line = line.clone();
+        if let Some(o) = line.as_object_mut() {
+            o.entry("time")
+                .or_insert_with(|| serde_json::json!(super::tensorboard::unix_time()));
+        }
         let p = self.metrics_path();
         let mut f = fs::OpenOptions::new()
             .create(true)

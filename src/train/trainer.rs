@@ -48,6 +48,25 @@ pub struct LoopConfig {
     pub progress: ProgressMode,
 }
 
+/// What a run records besides `metrics.jsonl` and its checkpoints (`train.tensorboard`,
+/// `train.loss_curve_log_y`); none of it changes a number of the run.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct Tracking {
+    /// Also write TensorBoard event files into `RUN/tensorboard/`.
+    pub tensorboard: bool,
+    /// Draw `loss_curve.png` on a logarithmic y axis.
+    pub loss_curve_log_y: bool,
+}
+
+impl Default for Tracking {
+    fn default() -> Self {
+        Self {
+            tensorboard: false,
+            loss_curve_log_y: true,
+        }
+    }
+}
+
 /// One optimiser step's numbers.
 #[derive(Debug, Clone, PartialEq)]
 pub struct StepMetrics {
@@ -74,6 +93,24 @@ pub struct StepMetrics {
 }
 
 impl StepMetrics {
+    /// The scalars TensorBoard gets, tagged `train/<metrics.jsonl key>`.
+    pub fn scalars(&self) -> Vec<(String, f64)> {
+        [
+            ("loss", self.loss),
+            ("loss_video", self.loss_video),
+            ("loss_action", self.loss_action),
+            ("loss_align", self.loss_align),
+            ("cos_mean", self.cos_mean),
+            ("lr", self.lr),
+            ("grad_norm", self.grad_norm),
+            ("step_s", self.step_s),
+            ("data_s", self.data_s),
+        ]
+        .into_iter()
+        .map(|(k, v)| (format!("train/{k}"), v))
+        .collect()
+    }
+
     /// As a metrics.jsonl object.
     pub fn json(&self) -> serde_json::Value {
         serde_json::json!({
@@ -142,6 +179,10 @@ pub struct Trainer<'a, M: WorldActionModel> {
     pub step: u64,
     /// `(every, hook)`: evaluation every `every` steps (and at the end).
     pub eval: Option<(u64, EvalFn<'a, M>)>,
+    /// TensorBoard and loss-curve settings.
+    pub tracking: Tracking,
+    /// The TensorBoard event file, opened at the first logged step.
+    tensorboard: Option<super::tensorboard::EventWriter>,
 }
 
 impl<'a, M: WorldActionModel> Trainer<'a, M> {
@@ -235,6 +276,8 @@ impl<'a, M: WorldActionModel> Trainer<'a, M> {
             run,
             step,
             eval: None,
+            tracking: Tracking::default(),
+            tensorboard: None,
         })
     }
 
@@ -254,7 +297,35 @@ impl<'a, M: WorldActionModel> Trainer<'a, M> {
             line[k] = serde_json::json!(v);
         }
         self.run.append_metrics(&line)?;
+        let tagged: Vec<(String, f64)> = m.iter().map(|(k, v)| (format!("eval/{k}"), *v)).collect();
+        self.log_tensorboard(&tagged)?;
         Ok(Some(m))
+    }
+
+    /// Append `scalars` at the current step to the run's TensorBoard event file (opened on the
+    /// first call; a no-op unless `tracking.tensorboard`).
+    fn log_tensorboard(&mut self, scalars: &[(String, f64)]) -> Result<(), TrainError> {
+        if !self.tracking.tensorboard {
+            return Ok(());
+        }
+        let dir = self.run.root().join("tensorboard");
+        let io = |source| TrainError::Io {
+            path: dir.display().to_string(),
+            source,
+        };
+        if self.tensorboard.is_none() {
+            self.run.create()?;
+            self.tensorboard = Some(super::tensorboard::EventWriter::create(&dir).map_err(io)?);
+        }
+        let v: Vec<(&str, f32)> = scalars
+            .iter()
+            .map(|(k, v)| (k.as_str(), *v as f32))
+            .collect();
+        self.tensorboard
+            .as_mut()
+            .expect("opened above")
+            .scalars(self.step, &v)
+            .map_err(io)
     }
 
     fn state(&self) -> TrainingState {
@@ -448,6 +519,7 @@ impl<'a, M: WorldActionModel> Trainer<'a, M> {
             let last = self.step == end;
             if self.step.is_multiple_of(self.cfg.log_every.max(1)) || last {
                 self.run.append_metrics(&m.json())?;
+                self.log_tensorboard(&m.scalars())?;
                 prog.println(&m.line());
             }
             let every = self.eval.as_ref().map_or(0, |(e, _)| *e);
@@ -459,7 +531,11 @@ impl<'a, M: WorldActionModel> Trainer<'a, M> {
             }
             if self.step.is_multiple_of(self.cfg.save_every.max(1)) || last {
                 let dir = self.save()?;
-                let _ = super::plot::write_loss_curve(&self.run);
+                if let Err(e) =
+                    super::plot::write_loss_curve(&self.run, self.tracking.loss_curve_log_y)
+                {
+                    prog.println(&format!("warning: loss curve not drawn: {e}"));
+                }
                 prog.println(&format!("saved {}", dir.display()));
             }
             out.push(m);
