@@ -65,23 +65,93 @@ fn an_export_is_portable_and_a_checkpoint_is_a_policy() {
     );
     ok(&o, "finetune --out");
 
-    // push-to-hub is refused before anything is written
+    // --push-to-hub runs the Hugging Face CLI on the finished export; without one on PATH it is
+    // refused before anything is written
     let ex = tmp.path().join("a/export");
-    let o = bin()
-        .args(["export", "--checkpoint"])
-        .arg(&run)
-        .arg("--out")
-        .arg(&ex)
-        .args(["--push-to-hub", "org/name"])
-        .output()
-        .unwrap();
+    let push = |out: &Path, path: &Path, id: &str| {
+        bin()
+            .args(["export", "--checkpoint"])
+            .arg(&run)
+            .arg("--out")
+            .arg(out)
+            .args(["--push-to-hub", id])
+            .env("PATH", path)
+            .env_remove("HF_HUB_OFFLINE")
+            .output()
+            .unwrap()
+    };
+    let empty = tmp.path().join("empty-bin");
+    std::fs::create_dir_all(&empty).unwrap();
+    let o = push(&ex, &empty, "org/name");
     assert!(!o.status.success());
     let e = String::from_utf8_lossy(&o.stderr);
     assert!(
-        e.contains("not supported") && e.contains("huggingface-cli upload org/name"),
+        e.contains("neither `hf` nor `huggingface-cli` is on PATH")
+            && e.contains("pip install -U huggingface_hub"),
         "{e}"
     );
     assert!(!ex.exists());
+    // a fake `hf` records its arguments and what the directory held when it ran
+    let fake = tmp.path().join("fake-bin");
+    std::fs::create_dir_all(&fake).unwrap();
+    let log = tmp.path().join("hf.log");
+    let script = format!(
+        "#!/bin/sh\nprintf '%s\\n' \"$@\" > {log}\n/bin/ls \"$3\" >> {log}\n[ \"$2\" = org/fail ] && exit 3\nexit 0\n",
+        log = log.display()
+    );
+    let hf = fake.join("hf");
+    std::fs::write(&hf, script).unwrap();
+    {
+        use std::os::unix::fs::PermissionsExt;
+        std::fs::set_permissions(&hf, std::fs::Permissions::from_mode(0o755)).unwrap();
+    }
+    let pushed = tmp.path().join("pushed");
+    let o = push(&pushed, &fake, "org/name@v1");
+    let out = ok(&o, "export --push-to-hub");
+    assert!(
+        out.contains("pushed ") && out.contains("https://huggingface.co/org/name"),
+        "{out}"
+    );
+    let got = std::fs::read_to_string(&log).unwrap();
+    let lines: Vec<&str> = got.lines().collect();
+    assert_eq!(
+        lines[..8],
+        [
+            "upload",
+            "org/name",
+            pushed.to_str().unwrap(),
+            ".",
+            "--repo-type",
+            "model",
+            "--revision",
+            "v1"
+        ],
+        "{got}"
+    );
+    assert_eq!(lines[8], "--commit-message", "{got}");
+    for f in [
+        "model.safetensors",
+        "policy.json",
+        "README.md",
+        "config.json",
+    ] {
+        assert!(
+            lines[10..].contains(&f),
+            "{f} was not in the export at upload: {got}"
+        );
+    }
+    // a failed upload leaves the export complete and names the command to rerun
+    let failed = tmp.path().join("failed");
+    let o = push(&failed, &fake, "org/fail");
+    assert!(!o.status.success());
+    let e = String::from_utf8_lossy(&o.stderr);
+    assert!(
+        e.contains("the upload failed")
+            && e.contains("is complete and verified")
+            && e.contains("upload org/fail"),
+        "{e}"
+    );
+    assert!(failed.join("policy.json").is_file());
 
     // a run directory stands for its last checkpoint
     let o = bin()

@@ -49,10 +49,11 @@ pub struct ExportArgs {
     /// `Wan-AI/Wan2.2-TI2V-5B`) instead of copying the run's VAE file into the export.
     #[arg(long, value_name = "ID")]
     pub vae_id: Option<String>,
-    /// Upload the export to this Hugging Face model repo. Not supported by this build (the
-    /// hf-hub crate has no upload): refused before anything is written, with the
-    /// `huggingface-cli upload` command that does it.
-    #[arg(long, value_name = "ORG/NAME")]
+    /// Upload the finished, verified export to this Hugging Face model repo
+    /// (`org/name[@revision]`) with the official Hugging Face CLI (`hf upload`, or the older
+    /// `huggingface-cli upload`, from PATH; `pip install -U huggingface_hub`), which takes the
+    /// token from the usual places (`HF_TOKEN`, `hf auth login`) and creates the repo if needed.
+    #[arg(long, value_name = "ORG/NAME[@REV]")]
     pub push_to_hub: Option<String>,
 }
 
@@ -368,15 +369,8 @@ fn bytes(t: &BTreeMap<String, Tensor>) -> usize {
 
 /// Run the command.
 pub fn run(args: ExportArgs) -> anyhow::Result<()> {
-    if let Some(id) = &args.push_to_hub {
-        bail!(
-            "--push-to-hub {id}: uploading is not supported by this build (the hf-hub crate it \
-             uses downloads only); nothing was written. Export without --push-to-hub, then \
-             upload the directory with the Hugging Face CLI: `huggingface-cli upload {id} {} .` \
-             (it takes the token from HF_TOKEN or `huggingface-cli login`)",
-            args.out.display()
-        );
-    }
+    // an upload that cannot start is refused before anything is written
+    let push = args.push_to_hub.as_deref().map(push_plan).transpose()?;
     // a run directory stands for its last checkpoint
     let given = if !args.checkpoint.join(MODEL_WEIGHTS).exists()
         && args.checkpoint.join("checkpoints/last").is_dir()
@@ -566,7 +560,114 @@ pub fn run(args: ExportArgs) -> anyhow::Result<()> {
             "a plain WAM checkpoint (baseline run)"
         }
     );
+    if let Some(p) = push {
+        p.upload(&args.out)?;
+    }
     Ok(())
+}
+
+/// How `--push-to-hub` uploads: the Hugging Face CLI found on PATH, the repo and revision.
+struct PushPlan {
+    arg: String,
+    cli: PathBuf,
+    repo: String,
+    revision: Option<String>,
+}
+
+/// The first of `names` that is an executable file in a directory of `PATH`.
+fn find_on_path(names: &[&str]) -> Option<PathBuf> {
+    use std::os::unix::fs::PermissionsExt;
+    let path = std::env::var_os("PATH")?;
+    for name in names {
+        for dir in std::env::split_paths(&path) {
+            let p = dir.join(name);
+            let exec = std::fs::metadata(&p)
+                .map(|m| m.is_file() && m.permissions().mode() & 0o111 != 0)
+                .unwrap_or(false);
+            if exec {
+                return Some(p);
+            }
+        }
+    }
+    None
+}
+
+/// Check `--push-to-hub ID` before anything is written: a repo id, not offline, a CLI to run.
+fn push_plan(arg: &str) -> anyhow::Result<PushPlan> {
+    let (repo, revision) = match arg.split_once('@') {
+        Some((r, v)) => (r, Some(v.to_string())),
+        None => (arg, None),
+    };
+    if !crate::hub::looks_like_repo_id(repo) || revision.as_deref() == Some("") {
+        bail!(
+            "--push-to-hub {arg}: not a Hugging Face repo id; use ORG/NAME or ORG/NAME@REVISION \
+             (nothing was written)"
+        );
+    }
+    if crate::hub::HubOptions::from_env().offline {
+        bail!(
+            "--push-to-hub {arg}: HF_HUB_OFFLINE is set, so nothing can be uploaded; unset it, or \
+             export without --push-to-hub (nothing was written)"
+        );
+    }
+    let cli = find_on_path(&["hf", "huggingface-cli"]).with_context(|| {
+        format!(
+            "--push-to-hub {arg}: the upload runs the Hugging Face CLI, and neither `hf` nor \
+             `huggingface-cli` is on PATH; install it with `pip install -U huggingface_hub` (or \
+             export without --push-to-hub and upload the directory later); nothing was written"
+        )
+    })?;
+    Ok(PushPlan {
+        arg: arg.to_string(),
+        cli,
+        repo: repo.to_string(),
+        revision,
+    })
+}
+
+impl PushPlan {
+    /// `CLI upload REPO DIR . --repo-type model [--revision REV] --commit-message …`, with the
+    /// CLI's own output shown; a failure leaves the export complete and names the command to
+    /// rerun.
+    fn upload(&self, dir: &Path) -> anyhow::Result<()> {
+        let mut args: Vec<String> = vec![
+            "upload".into(),
+            self.repo.clone(),
+            dir.display().to_string(),
+            ".".into(),
+            "--repo-type".into(),
+            "model".into(),
+        ];
+        if let Some(r) = &self.revision {
+            args.extend(["--revision".into(), r.clone()]);
+        }
+        args.extend([
+            "--commit-message".into(),
+            format!("robust-wam export ({})", super::VERSION),
+        ]);
+        let shown = format!("{} {}", self.cli.display(), args.join(" "));
+        println!("uploading to https://huggingface.co/{}: {shown}", self.repo);
+        let st = std::process::Command::new(&self.cli)
+            .args(&args)
+            .status()
+            .with_context(|| format!("--push-to-hub {}: cannot run {shown}", self.arg))?;
+        if !st.success() {
+            bail!(
+                "--push-to-hub {}: the upload failed ({st}); the export {} is complete and \
+                 verified. Fix the cause the CLI printed (a token: HF_TOKEN or `hf auth login`; \
+                 write access to {}), then rerun: {shown}",
+                self.arg,
+                dir.display(),
+                self.repo
+            );
+        }
+        println!(
+            "pushed {} to https://huggingface.co/{}",
+            dir.display(),
+            self.repo
+        );
+        Ok(())
+    }
 }
 
 /// The export's temporary directory `.<out>.partial` beside `--out`: removed on drop unless
