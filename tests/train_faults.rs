@@ -342,6 +342,7 @@ fn export_and_predict_refuse_non_finite_weights_and_mixed_exports() {
             common::bin()
                 .args(["predict", "--checkpoint"])
                 .arg(dir)
+                .args(["--dataset", "tests/fixtures/datasets/mw-v30-image"])
                 .args(["--episode", "0", "--frame", "3"]),
             DEADLINE,
         )
