@@ -32,7 +32,7 @@ build:
 	$(CARGO) build --release
 
 ## The whole pipeline on the embedded default (committed MetaWorld dataset, tiny DINOv3 teacher,
-## tiny FastWAM): extract-targets → finetune → export → predict, artifacts under runs/demo/.
+## tiny FastWAM): extract-targets → finetune → export → predict → eval, artifacts under runs/demo/.
 demo: build
 	./scripts/demo.sh
 

@@ -219,6 +219,25 @@ pub fn bar_chart(
     write_png(path, buf, SIZE)
 }
 
+/// A tick label with at most 4 significant digits and no float noise (`0.30000000000000004` →
+/// `0.3`, `3.0` → `3`); very small or large magnitudes in scientific notation.
+pub fn tick_label(v: f64) -> String {
+    if v == 0.0 {
+        return "0".into();
+    }
+    let a = v.abs();
+    if !(1e-3..1e6).contains(&a) {
+        return format!("{v:.1e}");
+    }
+    let decimals = (3 - a.log10().floor() as i32).clamp(0, 6) as usize;
+    let s = format!("{v:.decimals$}");
+    if s.contains('.') {
+        s.trim_end_matches('0').trim_end_matches('.').to_string()
+    } else {
+        s
+    }
+}
+
 /// A line chart: one line per `(name, points)` series (colour per series, named in the
 /// legend), x and y ranges from the data, `log_y` for a logarithmic y axis (every y must then
 /// be > 0). Points need not be sorted; non-finite points are an error.
@@ -286,6 +305,9 @@ pub fn line_chart(
                     .configure_mesh()
                     .x_label_style((FAMILY, 14))
                     .y_label_style((FAMILY, 14))
+                    .light_line_style(RGBColor(238, 238, 238))
+                    .max_light_lines(3)
+                    .y_label_formatter(&|y: &f64| tick_label(*y))
                     .x_label_formatter(&|x: &f64| {
                         // whole numbers (steps, epochs) without a decimal point
                         if x.fract() == 0.0 && x.abs() < 1e15 {
@@ -333,6 +355,18 @@ pub fn line_chart(
 
 #[cfg(test)]
 mod tests {
+    #[test]
+    fn tick_labels_have_no_float_noise() {
+        assert_eq!(tick_label(0.30000000000000004), "0.3");
+        assert_eq!(tick_label(0.7000000000000001), "0.7");
+        assert_eq!(tick_label(3.0), "3");
+        assert_eq!(tick_label(0.05), "0.05");
+        assert_eq!(tick_label(1234.0), "1234");
+        assert_eq!(tick_label(12.25), "12.25");
+        assert_eq!(tick_label(2.5e-5), "2.5e-5");
+        assert_eq!(tick_label(0.0), "0");
+    }
+
     use super::*;
 
     /// The PNG decodes at [`SIZE`], is not one colour, and holds the series' colours.

@@ -18,9 +18,38 @@ pub const CURVES: &[(&str, &str, bool)] = &[
 ];
 
 /// The series of `metrics` (objects with `step`; eval lines have `"kind": "eval"`): one per
-/// [`CURVES`] entry that has a point. On a log axis, points ≤ 0 are left out (the baseline's
-/// align loss is 0), and a series without a point left is dropped.
+/// [`CURVES`] entry that has a point, and after the total loss its trailing mean over [`SMOOTH`]
+/// logged steps. On a log axis, points ≤ 0 are left out (the baseline's align loss is 0), and a
+/// series without a point left is dropped.
 pub fn series(metrics: &[serde_json::Value], log_y: bool) -> Vec<(String, Vec<(f64, f64)>)> {
+    let mut out = raw_series(metrics, log_y);
+    // the total loss of single steps is noisy (flow-matching draws t per sample): its trend
+    if let Some((_, total)) = out
+        .first()
+        .filter(|(n, p)| n == CURVES[0].1 && p.len() >= 2 * SMOOTH)
+    {
+        let mean: Vec<(f64, f64)> = (SMOOTH - 1..total.len())
+            .map(|i| {
+                let w = &total[i + 1 - SMOOTH..=i];
+                (
+                    total[i].0,
+                    w.iter().map(|p| p.1).sum::<f64>() / SMOOTH as f64,
+                )
+            })
+            .collect();
+        out.insert(
+            1,
+            (format!("total loss, mean of {SMOOTH} logged steps"), mean),
+        );
+    }
+    out
+}
+
+/// The trailing window of the smoothed total loss (drawn once at least twice as many training
+/// lines are logged).
+pub const SMOOTH: usize = 10;
+
+fn raw_series(metrics: &[serde_json::Value], log_y: bool) -> Vec<(String, Vec<(f64, f64)>)> {
     CURVES
         .iter()
         .filter_map(|(key, name, eval)| {
@@ -83,6 +112,15 @@ mod tests {
         );
         assert_eq!(s[0].1, [(1.0, 2.0), (2.0, 1.5)]);
         assert_eq!(s[3].1, [(2.0, 0.3)]);
+        // 20 logged steps: the trailing mean of the total loss follows it
+        let long: Vec<serde_json::Value> = (1..=20)
+            .map(|i| serde_json::json!({"step": i, "loss": i as f64}))
+            .collect();
+        let s2 = series(&long, true);
+        assert_eq!(s2[1].0, "total loss, mean of 10 logged steps");
+        assert_eq!(s2[1].1.len(), 11);
+        assert_eq!(s2[1].1[0], (10.0, 5.5));
+        assert_eq!(s2[1].1[10], (20.0, 15.5));
         // a linear axis keeps the zero align loss
         assert!(series(&m, false)
             .iter()
