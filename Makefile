@@ -1,7 +1,7 @@
 # robust-wam developer entry points. `make test` is the test command CI runs.
 CARGO ?= cargo
 
-.PHONY: test lint build demo bench fmt deps
+.PHONY: test lint build demo bench fmt deps metaworld-venv
 
 ## Install the system packages the build needs (Debian/Ubuntu; run as root), and .venv-serve.
 deps:
@@ -42,3 +42,13 @@ bench:
 	$(CARGO) bench --bench umt5
 	$(CARGO) bench --bench fastwam
 	$(CARGO) bench --bench serve
+
+## The MetaWorld closed-loop harness's environment (scripts/eval_metaworld.py, docs/eval.md): the
+## simulator versions the committed MetaWorld datasets were rendered with, and the stock
+## openpi-client. Heavy (~300 MB), so not part of `deps` or CI. Headless rendering needs the
+## Debian packages libegl1 libosmesa6 libgl1 (as root: apt-get install -y libegl1 libosmesa6 libgl1).
+metaworld-venv:
+	test -x .venv-metaworld/bin/python || python3 -m venv .venv-metaworld
+	.venv-metaworld/bin/python -m pip install -q "metaworld==3.1.1" "mujoco==3.3.0" \
+		"gymnasium==1.4.0" packaging "openpi-client==0.1.2" "numpy<2" typing_extensions "pillow==13.0.0"
+	MUJOCO_GL=egl .venv-metaworld/bin/python -c "import metaworld, mujoco, openpi_client; print('metaworld-venv ok: mujoco', mujoco.__version__)"
