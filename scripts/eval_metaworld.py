@@ -285,6 +285,14 @@ class TaskEnv:
                 f"{type(e).__name__}: {e}\nInstall libegl1 libosmesa6 libgl1 (apt-get install -y "
                 "libegl1 libosmesa6 libgl1), or try MUJOCO_GL=osmesa") from e
 
+    def close(self):
+        self.renderer.close()
+
+    def expert(self):
+        from metaworld.policies import ENV_POLICY_MAP
+
+        return ENV_POLICY_MAP[self.task]()
+
     def set_layout(self, index):
         self.env.set_task(self.mt1.train_tasks[index % len(self.mt1.train_tasks)])
         return self.env._last_rand_vec.copy()
@@ -338,6 +346,7 @@ def run_episode(client, meta, tenv, cond, episode, args):
     image_keys = meta["image_keys"]
     state_keys = meta["state_keys"]
     prompt = TASK_TEXT[tenv.task]
+    expert = tenv.expert() if client is None else None
     chunk = []
     queries = 0
     infer_ms = []
@@ -354,10 +363,12 @@ def run_episode(client, meta, tenv, cond, episode, args):
             request[state_keys[0]] = np.asarray(obs[:STATE_DIM], dtype=np.float32)
             request[meta["prompt_key"]] = prompt
             t_q = time.perf_counter()
-            out = client.infer(request)
+            if client is None:  # --policy expert: MetaWorld's scripted expert on the full 39-D obs
+                actions = np.asarray([expert.get_action(obs)], dtype=np.float32)
+            else:
+                actions = np.asarray(client.infer(request)["actions"], dtype=np.float32)
             infer_ms.append((time.perf_counter() - t_q) * 1e3)
             queries += 1
-            actions = np.asarray(out["actions"], dtype=np.float32)
             if actions.ndim != 2 or actions.shape[1] != ACTION_DIM:
                 raise SystemExit(f"error: the server answered actions of shape {actions.shape}; "
                                  f"MetaWorld needs [L, {ACTION_DIM}]")
@@ -412,6 +423,10 @@ def main(argv=None):
         + ", ".join(KINDS[1:]) + f"\ndefault: {DEFAULT_CONDITIONS}\n\n"
         "example:\n  robust-wam serve --checkpoint runs/x/export --port 8765 &\n"
         "  .venv-metaworld/bin/python scripts/eval_metaworld.py --port 8765 --episodes 2 --out runs/mw_eval")
+    p.add_argument("--policy", choices=["server", "expert"], default="server",
+                   help="server (default): query the robust-wam server; expert: no server, MetaWorld's "
+                   "scripted expert (which sees the full 39-D observation) acts every step — a check "
+                   "of the harness, its success detection and that every perturbation stays solvable")
     p.add_argument("--host", default="127.0.0.1", help="server host (default 127.0.0.1)")
     p.add_argument("--port", type=int, default=8000, help="server port (default 8000)")
     p.add_argument("--api-key", default=os.environ.get("ROBUST_WAM_API_KEY"),
@@ -459,6 +474,19 @@ def main(argv=None):
               "were rendered with metaworld 3.1.1 / mujoco 3.3.0 (make metaworld-venv)", file=sys.stderr)
 
     uri = f"ws://{args.host}:{args.port}"
+    if args.policy == "expert":
+        client = None
+        meta = {"server": "none", "model": "metaworld scripted expert", "checkpoint": "expert",
+                "cameras": list(CAMERAS), "image_keys": ["observation/image", "observation/wrist_image"],
+                "state_keys": ["observation/state"], "prompt_key": "prompt", "state_dim": STATE_DIM,
+                "action_dim": ACTION_DIM, "action_horizon": 1}
+    else:
+        client, meta = connect(args, uri, websocket_client_policy)
+    cameras = list(meta.get("cameras", []))
+    run_all(args, client, meta, cameras, tasks, conditions, uri)
+
+
+def connect(args, uri, websocket_client_policy):
     try:
         client = websocket_client_policy.WebsocketClientPolicy(host=args.host, port=args.port,
                                                                api_key=args.api_key)
@@ -483,6 +511,10 @@ def main(argv=None):
     if len(meta.get("state_keys", [])) != 1:
         raise SystemExit(f"error: the server maps the state from {meta.get('state_keys')}; this harness "
                          "sends the 18-D state under one key (serve with the default --state-key)")
+    return client, meta
+
+
+def run_all(args, client, meta, cameras, tasks, conditions, uri):
 
     os.makedirs(args.out, exist_ok=True)
     results = []
@@ -505,6 +537,7 @@ def main(argv=None):
                       f"{'SUCCESS' if r.success else 'fail'} after {r.length} steps, {r.queries} "
                       f"queries ({r.infer_ms_mean:.0f} ms each), {r.seconds:.1f} s", flush=True)
                 write_outputs(args, meta, tasks, conditions, results, time.perf_counter() - t_all)
+        tenv.close()
     table = write_outputs(args, meta, tasks, conditions, results, time.perf_counter() - t_all)
     print()
     print(table)
