@@ -78,10 +78,12 @@ def main():
         action = np.clip(expert.get_action(obs), -1, 1).astype(np.float32)
         action_d = float(np.abs(action - ref[f"data/{idx}/action"]).max())
         imgs = tenv.render()
-        img_d = {}
+        img_d, img_mean = {}, {}
         for cam, img in imgs.items():
             stored = ref[f"frames/{idx}/{cam}"].transpose(1, 2, 0)
-            img_d[cam] = int(np.abs(img.astype(int) - stored.astype(int)).max())
+            diff = np.abs(img.astype(int) - stored.astype(int))
+            img_d[cam] = int(diff.max())
+            img_mean[cam] = float(diff.mean())
         _, _, _, _, info = tenv.env.step(action)
         succ = bool(info["success"] > 0.5)
         succ_ref = bool(np.asarray(ref[f"data/{idx}/next.success"]).reshape(-1)[0])
@@ -89,7 +91,7 @@ def main():
         bad += not ok
         print(f"index {idx:3d} = episode {ep} ({e['task']}, train task {e['metaworld_train_task']}) frame {frame:3d}: "
               f"state max|d| {state_d:.2g}, action max|d| {action_d:.2g}, next.success {succ} (stored {succ_ref}), "
-              "image max|d| " + ", ".join(f"{k.split('.')[-1]} {v}" for k, v in img_d.items())
+              "image max|d| (mean) " + ", ".join(f"{k.split('.')[-1]} {v} ({img_mean[k]:.2f})" for k, v in img_d.items())
               + ("" if ok else "   <-- MISMATCH"))
     for tenv in envs.values():
         tenv.close()
