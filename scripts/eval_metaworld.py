@@ -330,6 +330,16 @@ class EpisodeResult:
     first_success_step: int | None = None
 
 
+def save_first_frames(out, task, cond, imgs):
+    """OUT/frames/TASK__CONDITION.png: the first observation of episode 0, cameras side by side."""
+    import numpy as np
+    from PIL import Image
+
+    os.makedirs(os.path.join(out, "frames"), exist_ok=True)
+    row = np.concatenate([imgs[k] for k in sorted(imgs)], axis=1)
+    Image.fromarray(row).save(os.path.join(out, "frames", f"{task}__{cond.replace(':', '_s')}.png"))
+
+
 def run_episode(client, meta, tenv, cond, episode, args):
     import numpy as np
 
@@ -359,6 +369,8 @@ def run_episode(client, meta, tenv, cond, episode, args):
             imgs = tenv.render()
             if cond.kind in IMAGE_PERTURBATIONS:
                 imgs = {k: IMAGE_PERTURBATIONS[cond.kind](v, rng, cond.severity) for k, v in imgs.items()}
+            if queries == 0 and episode == 0 and args.save_frames:
+                save_first_frames(args.out, tenv.task, cond.name, imgs)
             request = {image_keys[i]: imgs[cam] for i, cam in enumerate(tenv.cameras)}
             request[state_keys[0]] = np.asarray(obs[:STATE_DIM], dtype=np.float32)
             request[meta["prompt_key"]] = prompt
@@ -446,6 +458,8 @@ def main(argv=None):
                    help="execute the first N actions of each chunk, then query again (default: the whole chunk)")
     p.add_argument("--image-size", type=int, default=64,
                    help="side of the images sent (default 64: mw-v30-image; 96 for the video sets)")
+    p.add_argument("--save-frames", action="store_true",
+                   help="write the first observation of episode 0 of every task × condition to OUT/frames/")
     p.add_argument("--render-size", type=int, default=96,
                    help="side MetaWorld renders at before the bilinear resize (default 96, as the datasets)")
     args = p.parse_args(argv)
