@@ -366,6 +366,13 @@ def run_episode(client, meta, tenv, cond, episode, args):
     steps = 0
     for t in range(args.max_steps):
         if not chunk:
+            if client is None and not (queries == 0 and episode == 0 and args.save_frames):
+                # the expert reads the 39-D observation only: skip the (software-GL, ~0.1-0.2 s) renders
+                actions = np.asarray([expert.get_action(obs)], dtype=np.float32)
+                queries += 1
+                chunk = list(actions)
+                imgs = None
+        if not chunk:
             imgs = tenv.render()
             if cond.kind in IMAGE_PERTURBATIONS:
                 imgs = {k: IMAGE_PERTURBATIONS[cond.kind](v, rng, cond.severity) for k, v in imgs.items()}
