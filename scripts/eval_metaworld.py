@@ -560,6 +560,8 @@ def run_all(args, client, meta, cameras, tasks, conditions, uri):
                 write_outputs(args, meta, tasks, conditions, results, time.perf_counter() - t_all)
         tenv.close()
     table = write_outputs(args, meta, tasks, conditions, results, time.perf_counter() - t_all)
+    if client is not None:
+        client._ws.close()  # openpi-client has no close(); a close frame, not a dropped socket
     print()
     print(table)
     print(f"\n{len(results)} episodes in {time.perf_counter() - t_all:.0f} s; written "
