@@ -328,6 +328,10 @@ class EpisodeResult:
     infer_ms_mean: float
     perturbation: dict = field(default_factory=dict)
     first_success_step: int | None = None
+    hand_start: list = field(default_factory=list)  # state[0:3] after reset, m
+    hand_end: list = field(default_factory=list)
+    action_abs_mean: float = 0.0  # mean |a| of the executed (clipped) actions
+    clipped_frac: float = 0.0  # fraction of action values the clip to [-1, 1] changed
 
 
 def save_first_frames(out, task, cond, imgs):
@@ -352,6 +356,8 @@ def run_episode(client, meta, tenv, cond, episode, args):
     if cond.kind in MODEL_PERTURBATIONS:
         info_p = MODEL_PERTURBATIONS[cond.kind](env, rng, cond.severity)
     obs, _ = env.reset(seed=args.seed * 1000 + episode)
+    hand_start = obs[:3].round(4).tolist()
+    executed, clipped = [], 0
 
     image_keys = meta["image_keys"]
     state_keys = meta["state_keys"]
@@ -395,7 +401,10 @@ def run_episode(client, meta, tenv, cond, episode, args):
                 raise SystemExit("error: the server answered non-finite actions")
             n = actions.shape[0] if args.replan is None else min(args.replan, actions.shape[0])
             chunk = list(actions[:n])
-        a = np.clip(chunk.pop(0), -1.0, 1.0)
+        raw = chunk.pop(0)
+        a = np.clip(raw, -1.0, 1.0)
+        clipped += int(np.sum(a != raw))
+        executed.append(np.abs(a))
         obs, _r, _term, trunc, info = env.step(a)
         steps = t + 1
         if info.get("success", 0.0) > 0.5:
@@ -408,7 +417,9 @@ def run_episode(client, meta, tenv, cond, episode, args):
         task=tenv.task, condition=cond.name, episode=episode, train_task=layout, success=success,
         length=steps, queries=queries, seconds=time.perf_counter() - t0,
         infer_ms_mean=float(np.mean(infer_ms)) if infer_ms else 0.0,
-        perturbation=info_p, first_success_step=first_success)
+        perturbation=info_p, first_success_step=first_success, hand_start=hand_start,
+        hand_end=obs[:3].round(4).tolist(), action_abs_mean=float(np.mean(executed)),
+        clipped_frac=clipped / (ACTION_DIM * max(1, len(executed))))
 
 
 # --------------------------------------------------------------------------------------------
@@ -556,7 +567,9 @@ def run_all(args, client, meta, cameras, tasks, conditions, uri):
                 done += 1
                 print(f"[{done}/{total}] {task} {cond.name} ep {ep} (layout {r.train_task}): "
                       f"{'SUCCESS' if r.success else 'fail'} after {r.length} steps, {r.queries} "
-                      f"queries ({r.infer_ms_mean:.0f} ms each), {r.seconds:.1f} s", flush=True)
+                      f"queries ({r.infer_ms_mean:.0f} ms each), {r.seconds:.1f} s; hand moved "
+                      f"{hand_moved(r):.3f} m, mean |a| {r.action_abs_mean:.2f}, clipped {100 * r.clipped_frac:.0f} %",
+                      flush=True)
                 write_outputs(args, meta, tasks, conditions, results, time.perf_counter() - t_all)
         tenv.close()
     table = write_outputs(args, meta, tasks, conditions, results, time.perf_counter() - t_all)
@@ -566,6 +579,12 @@ def run_all(args, client, meta, cameras, tasks, conditions, uri):
     print(table)
     print(f"\n{len(results)} episodes in {time.perf_counter() - t_all:.0f} s; written "
           f"{os.path.join(args.out, 'summary.md')} and {os.path.join(args.out, 'results.json')}")
+
+
+def hand_moved(r):
+    import numpy as np
+
+    return float(np.linalg.norm(np.subtract(r.hand_end, r.hand_start)))
 
 
 def metaworld_version():
