@@ -45,7 +45,7 @@ bench:
 
 ## The MetaWorld closed-loop harness's environment (scripts/eval_metaworld.py, docs/eval.md): the
 ## simulator versions the committed MetaWorld datasets were rendered with, and the stock
-## openpi-client. Heavy (~300 MB), so not part of `deps` or CI. Headless rendering needs the
+## openpi-client. Heavy (~380 MB), so not part of `deps` or CI. Headless rendering needs the
 ## Debian packages libegl1 libosmesa6 libgl1 (as root: apt-get install -y libegl1 libosmesa6 libgl1).
 metaworld-venv:
 	test -x .venv-metaworld/bin/python || python3 -m venv .venv-metaworld
