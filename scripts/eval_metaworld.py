@@ -450,9 +450,11 @@ def main(argv=None):
         "stock openpi-client. Success rate and mean episode length per task × condition.",
         formatter_class=argparse.RawDescriptionHelpFormatter,
         epilog="conditions: ind, or KIND:SEVERITY (1..5) with KIND one of "
-        + ", ".join(KINDS[1:]) + f"\ndefault: {DEFAULT_CONDITIONS}\n\n"
+        + ", ".join(KINDS[1:]) + f"\ndefault: {DEFAULT_CONDITIONS}\n"
+        + "".join(f"  {k}: {' '.join(f.__doc__.split())}\n"
+                  for k, f in {**MODEL_PERTURBATIONS, **IMAGE_PERTURBATIONS}.items()) + "\n"
         "example:\n  robust-wam serve --checkpoint runs/x/export --port 8765 &\n"
-        "  .venv-metaworld/bin/python scripts/eval_metaworld.py --port 8765 --episodes 2 --out runs/mw_eval")
+        "  .venv-metaworld/bin/python scripts/eval_metaworld.py --port 8765 --episodes 2 --out runs/mw_eval\n")
     p.add_argument("--policy", choices=["server", "expert"], default="server",
                    help="server (default): query the robust-wam server; expert: no server, MetaWorld's "
                    "scripted expert (which sees the full 39-D observation) acts every step — a check "
