@@ -277,15 +277,21 @@ pub fn line_chart(
     if x1 <= x0 {
         x1 = x0 + 1.0;
     }
+    // the legend (upper right) gets the top of the plot to itself: a band of `frac` of the
+    // height above the data, one legend row ≈ 5.5 % of it
+    let frac = (0.055 * series.len() as f64 + 0.04).min(0.5);
+    let room = frac / (1.0 - frac);
     if log_y {
         // a decade of headroom split around the data when it is flat
         if y1 <= y0 {
             (y0, y1) = (y0 / 2.0, y1 * 2.0);
         }
         (y0, y1) = (y0 / 1.1, y1 * 1.1);
+        y1 *= (y1 / y0).powf(room);
     } else {
         let pad = if y1 > y0 { (y1 - y0) * 0.05 } else { 1.0 };
         (y0, y1) = (y0 - pad, y1 + pad);
+        y1 += (y1 - y0) * room;
     }
     register_font();
     let (w, h) = SIZE;
