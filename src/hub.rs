@@ -386,6 +386,28 @@ fn status_of(msg: &str) -> Option<u16> {
         .ok()
 }
 
+/// The hub client `opts` describe (cache, token, progress, endpoint).
+fn api(opts: &HubOptions) -> Result<hf_hub::api::sync::Api, hf_hub::api::sync::ApiError> {
+    let mut builder = ApiBuilder::from_cache(Cache::new(opts.cache_dir.clone()))
+        .with_token(opts.token.clone())
+        .with_progress(opts.progress);
+    if let Some(e) = &opts.endpoint {
+        builder = builder.with_endpoint(e.clone());
+    }
+    builder.build()
+}
+
+/// A failed download of `file` from `repo` at `revision` (the HTTP status read from `msg`).
+fn download_error(repo: &str, revision: &str, file: &str, msg: String) -> HubError {
+    HubError::Download {
+        repo: repo.into(),
+        revision: revision.into(),
+        file: file.into(),
+        status: status_of(&msg),
+        msg,
+    }
+}
+
 fn resolve_online(
     repo: &str,
     revision: &str,
@@ -393,21 +415,8 @@ fn resolve_online(
     optional: &[&str],
     opts: &HubOptions,
 ) -> Result<ModelFiles, HubError> {
-    let download_err = |file: &str, msg: String| HubError::Download {
-        repo: repo.into(),
-        revision: revision.into(),
-        file: file.into(),
-        status: status_of(&msg),
-        msg,
-    };
-    let mut builder = ApiBuilder::from_cache(Cache::new(opts.cache_dir.clone()))
-        .with_token(opts.token.clone())
-        .with_progress(opts.progress);
-    if let Some(e) = &opts.endpoint {
-        builder = builder.with_endpoint(e.clone());
-    }
-    let api = builder
-        .build()
+    let download_err = |file: &str, msg: String| download_error(repo, revision, file, msg);
+    let api = api(opts)
         .map_err(|e| download_err(required.first().copied().unwrap_or(""), e.to_string()))?;
     let api_repo = api.repo(hub_repo(repo, revision));
     let mut files = BTreeMap::new();
@@ -515,22 +524,8 @@ fn download_snapshot(
     revision: &str,
     opts: &HubOptions,
 ) -> Result<PathBuf, HubError> {
-    let err = |file: &str, msg: String| HubError::Download {
-        repo: repo.into(),
-        revision: revision.into(),
-        file: file.into(),
-        status: status_of(&msg),
-        msg,
-    };
-    let mut builder = ApiBuilder::from_cache(Cache::new(opts.cache_dir.clone()))
-        .with_token(opts.token.clone())
-        .with_progress(opts.progress);
-    if let Some(e) = &opts.endpoint {
-        builder = builder.with_endpoint(e.clone());
-    }
-    let api = builder
-        .build()
-        .map_err(|e| err("(file list)", e.to_string()))?;
+    let err = |file: &str, msg: String| download_error(repo, revision, file, msg);
+    let api = api(opts).map_err(|e| err("(file list)", e.to_string()))?;
     let api_repo = api.repo(Repo::with_revision(
         repo.to_string(),
         kind.repo_type(),

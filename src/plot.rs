@@ -75,6 +75,25 @@ fn colour(i: usize) -> RGBColor {
 /// Width and height of the charts this module writes.
 pub const SIZE: (u32, u32) = (1000, 560);
 
+/// The legend of every chart: upper right, on a translucent white box with a black border.
+fn draw_legend<'a, DB, CT>(
+    chart: &mut ChartContext<'a, DB, CT>,
+    path: &Path,
+) -> Result<(), PlotError>
+where
+    DB: DrawingBackend + 'a,
+    CT: CoordTranslate,
+{
+    chart
+        .configure_series_labels()
+        .position(SeriesLabelPosition::UpperRight)
+        .background_style(WHITE.mix(0.85))
+        .border_style(BLACK)
+        .label_font((FAMILY, 15))
+        .draw()
+        .map_err(|e| draw_err(path, e))
+}
+
 fn draw_err(path: &Path, e: impl std::fmt::Display) -> PlotError {
     PlotError::Draw {
         path: path.display().to_string(),
@@ -206,14 +225,7 @@ pub fn bar_chart(
                 .label(name.as_str())
                 .legend(move |(x, y)| Rectangle::new([(x, y - 6), (x + 14, y + 6)], c.filled()));
         }
-        chart
-            .configure_series_labels()
-            .position(SeriesLabelPosition::UpperRight)
-            .background_style(WHITE.mix(0.85))
-            .border_style(BLACK)
-            .label_font((FAMILY, 15))
-            .draw()
-            .map_err(|e| draw_err(path, e))?;
+        draw_legend(&mut chart, path)?;
         root.present().map_err(|e| draw_err(path, e))?;
     }
     write_png(path, buf, SIZE)
@@ -339,14 +351,7 @@ pub fn line_chart(
                             PathElement::new(vec![(x, y), (x + 18, y)], c.stroke_width(3))
                         });
                 }
-                chart
-                    .configure_series_labels()
-                    .position(SeriesLabelPosition::UpperRight)
-                    .background_style(WHITE.mix(0.85))
-                    .border_style(BLACK)
-                    .label_font((FAMILY, 15))
-                    .draw()
-                    .map_err(|e| draw_err(path, e))?;
+                draw_legend(&mut chart, path)?;
             }};
         }
         if log_y {

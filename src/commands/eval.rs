@@ -13,7 +13,7 @@ use std::path::{Path, PathBuf};
 use anyhow::{bail, Context};
 use clap::Args;
 
-use super::predict::PolicySource;
+use super::predict::{PolicyLoadArgs, PolicySource};
 use super::PolicyLocation;
 use crate::data::LeRobotDataset;
 use crate::eval::suite::{Suite, IND};
@@ -62,25 +62,10 @@ pub struct EvalArgs {
     /// Windows per forward pass.
     #[arg(long, default_value_t = 8, value_parser = clap::value_parser!(u64).range(1..))]
     pub batch_size: u64,
-    /// Sampler steps (default: each model config's num_inference_steps).
-    #[arg(long)]
-    pub steps: Option<usize>,
-    /// VAE weights overriding every policy.json's: a file, or a Hugging Face id
-    /// `org/name[@rev]` (its Wan2.2_VAE.pth) or `org/name[@rev]:file`.
-    #[arg(long)]
-    pub vae: Option<String>,
-    /// Embed instructions on the fly with this umT5 encoder (a folder with the weights and
-    /// tokenizer.json, the weights file, or a Hugging Face repo id) instead of each run's text
-    /// source: for paraphrases a umT5 cache lacks.
-    #[arg(long)]
-    pub text_encoder: Option<String>,
-    /// The tokenizer of --text-encoder (`tokenizer.json` or its folder; default: beside the
-    /// weights).
-    #[arg(long, requires = "text_encoder")]
-    pub tokenizer: Option<PathBuf>,
-    /// `cpu`, `cuda`, `cuda:N`, `metal`.
-    #[arg(long, default_value = "cpu")]
-    pub device: String,
+    /// Sampler steps, VAE, on-the-fly text encoder and device, as for `predict` (applied to
+    /// every checkpoint).
+    #[command(flatten)]
+    pub load: PolicyLoadArgs,
     /// Progress display: a bar on a terminal, plain lines otherwise (auto), or forced.
     #[arg(long, value_enum, default_value_t = ProgressMode::Auto)]
     pub progress: ProgressMode,
@@ -208,11 +193,9 @@ impl Located {
         let (location, label) = super::locate_policy(arg)?;
         let pj = match &location {
             PolicyLocation::Export(d) => d.join(POLICY_JSON),
-            PolicyLocation::Training(ck) => ck
-                .parent()
-                .and_then(Path::parent)
-                .map(|r| r.join(POLICY_JSON))
-                .with_context(|| format!("--checkpoint {arg}: not inside RUN/checkpoints/"))?,
+            PolicyLocation::Training(ck) => super::export::checkpoint_run_root(ck)
+                .with_context(|| format!("--checkpoint {arg}"))?
+                .join(POLICY_JSON),
         };
         let spec = PolicySpec::read(&pj).with_context(|| format!("--checkpoint {arg}"))?;
         Ok(Self {
@@ -270,13 +253,8 @@ pub fn run(args: EvalArgs) -> anyhow::Result<()> {
     }
     let (eps, eps_from) = episodes(&args, &specs, &ds)?;
     let windows = spread_windows(&ds, &eps, args.windows as usize)?;
-    let device = parse_device(&args.device)?;
-    let opts = super::predict::policy_options(
-        args.vae.as_deref(),
-        args.text_encoder.as_deref(),
-        args.tokenizer.as_deref(),
-        args.steps,
-    )?;
+    let device = parse_device(&args.load.device)?;
+    let opts = args.load.options()?;
     std::fs::create_dir_all(&args.out).with_context(|| format!("--out {}", args.out.display()))?;
     let conds = conditions(&suite);
     eprintln!(

@@ -419,16 +419,7 @@ pub fn run(args: ExportArgs) -> anyhow::Result<()> {
         );
     }
     let run_root = cfg_path.parent().map(Path::to_path_buf).unwrap_or_default();
-    let (run_policy, run_mcfg) = (run_root.join(POLICY_JSON), run_root.join(MODEL_CONFIG));
-    for f in [&run_policy, &run_mcfg] {
-        if !f.is_file() {
-            bail!(
-                "{} is missing: the run predates policy export (finetune writes it at start); \
-                 resume the run once with `finetune --resume` to write it",
-                f.display()
-            );
-        }
-    }
+    let (run_policy, run_mcfg) = run_policy_files(&run_root)?;
     let mut kept = BTreeMap::new();
     let mut dropped = BTreeMap::new();
     for (k, t) in &all {
@@ -776,22 +767,16 @@ fn verify_actions(
     Ok(max)
 }
 
-/// A training checkpoint (`RUN/checkpoints/last`, `RUN/checkpoints/000100`) as a policy, exported
-/// in memory: what `export` would write, loaded as `Policy::load` loads an export (the WAM
-/// tensors in their dtype, the queries placed by the run's config, the alignment head dropped),
-/// with the run's `policy.json` and `model_config.yaml`. Nothing is written.
-pub fn policy_from_checkpoint(
-    ck: &Path,
-    device: &Device,
-    opts: &PolicyOptions,
-) -> anyhow::Result<Policy> {
-    let run_root = ck
-        .parent()
+/// The run directory of a training checkpoint `RUN/checkpoints/NNNNNN`.
+pub fn checkpoint_run_root(ck: &Path) -> anyhow::Result<&Path> {
+    ck.parent()
         .and_then(Path::parent)
-        .with_context(|| format!("{}: not inside RUN/checkpoints/", ck.display()))?;
-    let cfg_path = run_root.join("config.yaml");
-    let cfg = FinetuneConfig::load(&cfg_path, &[])
-        .with_context(|| format!("the run's config {}", cfg_path.display()))?;
+        .with_context(|| format!("{}: not inside RUN/checkpoints/", ck.display()))
+}
+
+/// The run's `policy.json` and `model_config.yaml` (finetune writes them at start), or the
+/// error that says how to get them.
+fn run_policy_files(run_root: &Path) -> anyhow::Result<(PathBuf, PathBuf)> {
     let (pp, mp) = (run_root.join(POLICY_JSON), run_root.join(MODEL_CONFIG));
     for f in [&pp, &mp] {
         if !f.is_file() {
@@ -802,6 +787,23 @@ pub fn policy_from_checkpoint(
             );
         }
     }
+    Ok((pp, mp))
+}
+
+/// A training checkpoint (`RUN/checkpoints/last`, `RUN/checkpoints/000100`) as a policy, exported
+/// in memory: what `export` would write, loaded as `Policy::load` loads an export (the WAM
+/// tensors in their dtype, the queries placed by the run's config, the alignment head dropped),
+/// with the run's `policy.json` and `model_config.yaml`. Nothing is written.
+pub fn policy_from_checkpoint(
+    ck: &Path,
+    device: &Device,
+    opts: &PolicyOptions,
+) -> anyhow::Result<Policy> {
+    let run_root = checkpoint_run_root(ck)?;
+    let cfg_path = run_root.join("config.yaml");
+    let cfg = FinetuneConfig::load(&cfg_path, &[])
+        .with_context(|| format!("the run's config {}", cfg_path.display()))?;
+    let (pp, mp) = run_policy_files(run_root)?;
     let spec = PolicySpec::read(&pp)?;
     let mcfg = read_model_config(&mp)?;
     let wp = ck.join(MODEL_WEIGHTS);

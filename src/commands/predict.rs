@@ -36,6 +36,14 @@ pub struct PolicyArgs {
     /// for every request).
     #[arg(long, default_value_t = 42)]
     pub seed: u64,
+    /// How the policy is loaded and sampled.
+    #[command(flatten)]
+    pub load: PolicyLoadArgs,
+}
+
+/// How a policy is loaded and sampled: the flags `predict`, `serve` and `eval` share.
+#[derive(Debug, Args)]
+pub struct PolicyLoadArgs {
     /// Sampler steps (default: the model config's num_inference_steps).
     #[arg(long)]
     pub steps: Option<usize>,
@@ -45,7 +53,8 @@ pub struct PolicyArgs {
     pub vae: Option<String>,
     /// Embed the prompt on the fly with this umT5 encoder instead of the run's text source: a
     /// folder with the weights and tokenizer.json, the weights file, or a Hugging Face repo id
-    /// `org/name[@revision]` (as for `encode-text --text-encoder`).
+    /// `org/name[@revision]` (as for `encode-text --text-encoder`); for instructions a umT5
+    /// cache lacks (paraphrases).
     #[arg(long)]
     pub text_encoder: Option<String>,
     /// The tokenizer of --text-encoder (`tokenizer.json` or its folder; default: beside the
@@ -81,16 +90,6 @@ impl PolicySource {
 }
 
 impl PolicyArgs {
-    /// The loading overrides (`--vae` and `--text-encoder` hub ids are resolved here).
-    pub fn options(&self) -> anyhow::Result<PolicyOptions> {
-        policy_options(
-            self.vae.as_deref(),
-            self.text_encoder.as_deref(),
-            self.tokenizer.as_deref(),
-            self.steps,
-        )
-    }
-
     /// Where the policy comes from (a `--checkpoint` is located, hub ids resolved).
     pub fn source(&self) -> anyhow::Result<PolicySource> {
         match (&self.checkpoint, &self.config) {
@@ -107,31 +106,31 @@ impl PolicyArgs {
     }
 }
 
-/// The loading overrides of `--vae`, `--text-encoder`, `--tokenizer` and `--steps` (shared by
-/// `predict`, `serve` and `eval`); hub ids are resolved here.
-pub fn policy_options(
-    vae: Option<&str>,
-    text_encoder: Option<&str>,
-    tokenizer: Option<&Path>,
-    steps: Option<usize>,
-) -> anyhow::Result<PolicyOptions> {
-    let opts = crate::hub::HubOptions::from_env();
-    let vae = vae
-        .map(|v| crate::hub::resolve_weights_file("--vae", v, crate::policy::VAE_FILE_NAMES, &opts))
-        .transpose()?;
-    let (text_encoder, hub_tokenizer) = match text_encoder {
-        Some(t) => {
-            let (p, tok) = super::encode_text::resolve_encoder(t, tokenizer.is_none())?;
-            (Some(p), tok)
-        }
-        None => (None, None),
-    };
-    Ok(PolicyOptions {
-        vae,
-        text_encoder,
-        text_tokenizer: tokenizer.map(Path::to_path_buf).or(hub_tokenizer),
-        steps,
-    })
+impl PolicyLoadArgs {
+    /// The loading overrides (`--vae` and `--text-encoder` hub ids are resolved here).
+    pub fn options(&self) -> anyhow::Result<PolicyOptions> {
+        let opts = crate::hub::HubOptions::from_env();
+        let vae = self
+            .vae
+            .as_deref()
+            .map(|v| {
+                crate::hub::resolve_weights_file("--vae", v, crate::policy::VAE_FILE_NAMES, &opts)
+            })
+            .transpose()?;
+        let (text_encoder, hub_tokenizer) = match &self.text_encoder {
+            Some(t) => {
+                let (p, tok) = super::encode_text::resolve_encoder(t, self.tokenizer.is_none())?;
+                (Some(p), tok)
+            }
+            None => (None, None),
+        };
+        Ok(PolicyOptions {
+            vae,
+            text_encoder,
+            text_tokenizer: self.tokenizer.clone().or(hub_tokenizer),
+            steps: self.steps,
+        })
+    }
 }
 
 /// Load the policy `src` names (an export, a training checkpoint exported in memory, or a
@@ -401,10 +400,10 @@ fn rows(v: &[f32], a: usize) -> Vec<Vec<f32>> {
 
 /// Run the command.
 pub fn run(args: PredictArgs) -> anyhow::Result<PolicyOutput> {
-    let device = parse_device(&args.policy.device)?;
+    let device = parse_device(&args.policy.load.device)?;
     let t0 = std::time::Instant::now();
     let src = args.policy.source()?;
-    let policy = load_policy(&src, &device, &args.policy.options()?)?;
+    let policy = load_policy(&src, &device, &args.policy.load.options()?)?;
     let source = src.label();
     let load_s = t0.elapsed().as_secs_f64();
     let given = !args.images.is_empty() || args.state.is_some();

@@ -152,8 +152,8 @@ pub fn run(args: ServeArgs) -> anyhow::Result<()> {
         stop.shutdown();
     })
     .context("installing the Ctrl-C handler")?;
-    let opts = args.policy.options()?;
-    let device_name = args.policy.device.clone();
+    let opts = args.policy.load.options()?;
+    let device_name = args.policy.load.device.clone();
     let seed = args.policy.seed;
     server
         .run(move || -> Result<PolicyServer, BoxError> {
