@@ -309,6 +309,21 @@ impl ChildServer {
         self.stderr.lock().unwrap().clone()
     }
 
+    /// Whether the server's stderr shows `needle` within `timeout` (its lines reach the test
+    /// through a reader thread, so a line the server wrote just before replying may lag).
+    fn log_shows(&self, needle: &str, timeout: Duration) -> bool {
+        let t = Instant::now();
+        loop {
+            if self.log().contains(needle) {
+                return true;
+            }
+            if t.elapsed() >= timeout {
+                return false;
+            }
+            thread::sleep(Duration::from_millis(20));
+        }
+    }
+
     fn stop(mut self) {
         drop(self.child.stdin.take());
         let t = Instant::now();
@@ -606,7 +621,11 @@ fn the_accept_loop_backs_off_at_the_fd_limit_and_recovers() {
         srv.log()
     );
     assert!(t.elapsed() < Duration::from_secs(3), "{:?}", t.elapsed());
-    assert!(srv.log().contains("accepting again after"), "{}", srv.log());
+    assert!(
+        srv.log_shows("accepting again after", Duration::from_secs(2)),
+        "{}",
+        srv.log()
+    );
     healthy(srv.addr);
     eprintln!("at the fd limit: {used} CPU ticks in 1 s");
     srv.stop();
