@@ -16,6 +16,10 @@
 
 pub mod fastwam;
 pub mod flow_matching;
+pub mod geact;
+pub mod parity;
+
+use std::collections::{BTreeMap, HashMap};
 
 use candle_core::backprop::GradStore;
 use candle_core::{Tensor, Var};
@@ -61,6 +65,42 @@ pub enum WamError {
 
 /// Result with [`WamError`].
 pub type Result<T> = std::result::Result<T, WamError>;
+
+/// Compare tensors against the expected key → shape list; every difference is one line of the
+/// error (missing, unexpected, mis-shaped).
+pub fn check_strict(
+    expected: &BTreeMap<String, Vec<usize>>,
+    got: &HashMap<String, Tensor>,
+    source: &str,
+) -> Result<()> {
+    let mut lines = vec![];
+    for (k, shape) in expected {
+        match got.get(k) {
+            None => lines.push(format!("  missing: {k} {shape:?}")),
+            Some(t) if t.dims() != shape.as_slice() => lines.push(format!(
+                "  mis-shaped: {k} is {:?}, the config expects {shape:?}",
+                t.dims()
+            )),
+            _ => {}
+        }
+    }
+    let mut unexpected: Vec<&String> = got.keys().filter(|k| !expected.contains_key(*k)).collect();
+    unexpected.sort();
+    for k in unexpected {
+        lines.push(format!("  unexpected: {k} {:?}", got[k].dims()));
+    }
+    if lines.is_empty() {
+        return Ok(());
+    }
+    lines.push(
+        "  (check that the model config matches the checkpoint: widths, heads, head dim, layers)"
+            .into(),
+    );
+    Err(WamError::CheckpointMismatch {
+        path: source.to_string(),
+        details: lines.join("\n"),
+    })
+}
 
 /// What a run's config must agree with in a family's model config, known before any weights
 /// load: the widths, the horizon, and where the family's video stream has frames in a training

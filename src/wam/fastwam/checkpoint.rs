@@ -32,41 +32,7 @@ fn ck_err(path: &Path, msg: impl Into<String>) -> WamError {
     }
 }
 
-/// Compare tensors against the expected key → shape list; every difference is one line of the
-/// error (missing, unexpected, mis-shaped).
-pub fn check_strict(
-    expected: &BTreeMap<String, Vec<usize>>,
-    got: &HashMap<String, Tensor>,
-    source: &str,
-) -> Result<()> {
-    let mut lines = vec![];
-    for (k, shape) in expected {
-        match got.get(k) {
-            None => lines.push(format!("  missing: {k} {shape:?}")),
-            Some(t) if t.dims() != shape.as_slice() => lines.push(format!(
-                "  mis-shaped: {k} is {:?}, the config expects {shape:?}",
-                t.dims()
-            )),
-            _ => {}
-        }
-    }
-    let mut unexpected: Vec<&String> = got.keys().filter(|k| !expected.contains_key(*k)).collect();
-    unexpected.sort();
-    for k in unexpected {
-        lines.push(format!("  unexpected: {k} {:?}", got[k].dims()));
-    }
-    if lines.is_empty() {
-        return Ok(());
-    }
-    lines.push(
-        "  (check that the model config matches the checkpoint: widths, heads, head dim, layers)"
-            .into(),
-    );
-    Err(WamError::CheckpointMismatch {
-        path: source.to_string(),
-        details: lines.join("\n"),
-    })
-}
+pub use crate::wam::check_strict;
 
 /// Read a checkpoint: `.pt`/`.pth`/`.bin` as the torch payload, `.safetensors` as named tensors
 /// (keys `mot.*`, `proprio_encoder.*`; extra non-model keys are kept and rejected by the strict

@@ -1,0 +1,192 @@
+//! GE-Act checkpoints in the reference's format (ARCHITECTURE §13): a diffusers directory with
+//! `config.json` and `diffusion_pytorch_model.safetensors` (or a sharded
+//! `diffusion_pytorch_model.safetensors.index.json`), keys exactly
+//! `LTXVideoTransformer3DModel.state_dict()`.
+//!
+//! The reference's `config.json` omits the action-expert settings (`action_in_channels`,
+//! `action_out_channels`, `action_num_attention_heads`, `action_attention_head_dim`); the head
+//! count cannot be inferred from the tensors (512 = 16×32 = 8×64), so they come from the model
+//! config and must agree with `config.json` where it has them. Our writer adds them to
+//! `config.json` (the reference rebuilds the model from its YAML and ignores them).
+
+use std::collections::{BTreeMap, HashMap};
+use std::path::{Path, PathBuf};
+
+use candle_core::{DType, Device, Tensor};
+
+use super::config::GeActDitConfig;
+use super::model::GeActDit;
+use crate::wam::{Result, WamError};
+
+/// The single-file weights name.
+pub const WEIGHTS: &str = "diffusion_pytorch_model.safetensors";
+/// The sharded index name.
+pub const INDEX: &str = "diffusion_pytorch_model.safetensors.index.json";
+
+fn io(path: &Path, source: std::io::Error) -> WamError {
+    WamError::Io {
+        path: path.display().to_string(),
+        source,
+    }
+}
+
+fn ck(path: &Path, msg: impl Into<String>) -> WamError {
+    WamError::Checkpoint {
+        path: path.display().to_string(),
+        msg: msg.into(),
+    }
+}
+
+/// Read `<dir>/config.json`.
+pub fn read_config(dir: &Path) -> Result<GeActDitConfig> {
+    let p = dir.join("config.json");
+    let text = std::fs::read_to_string(&p).map_err(|e| io(&p, e))?;
+    GeActDitConfig::from_json_str(&text, &p.display().to_string())
+}
+
+/// The safetensors files of a checkpoint directory: the single file, or every shard the index
+/// names (each once, in index order).
+pub fn weight_files(dir: &Path) -> Result<Vec<PathBuf>> {
+    let single = dir.join(WEIGHTS);
+    if single.is_file() {
+        return Ok(vec![single]);
+    }
+    let ip = dir.join(INDEX);
+    if !ip.is_file() {
+        return Err(ck(
+            dir,
+            format!(
+                "neither {WEIGHTS} nor {INDEX} is there: is this a GE-Act transformer directory?"
+            ),
+        ));
+    }
+    let text = std::fs::read_to_string(&ip).map_err(|e| io(&ip, e))?;
+    let v: serde_json::Value =
+        serde_json::from_str(&text).map_err(|e| ck(&ip, format!("not JSON: {e}")))?;
+    let map = v["weight_map"]
+        .as_object()
+        .ok_or_else(|| ck(&ip, "no `weight_map` object"))?;
+    let mut files: Vec<PathBuf> = vec![];
+    for f in map.values() {
+        let name = f
+            .as_str()
+            .ok_or_else(|| ck(&ip, "a weight_map value is not a file name"))?;
+        if name.contains('/') || name.contains("..") {
+            return Err(ck(
+                &ip,
+                format!("shard name `{name}` must be a plain file name"),
+            ));
+        }
+        let p = dir.join(name);
+        if !files.contains(&p) {
+            files.push(p);
+        }
+    }
+    Ok(files)
+}
+
+/// Read every tensor of a checkpoint directory (or of one `.safetensors` file) on the CPU.
+pub fn read_tensors(path: &Path) -> Result<HashMap<String, Tensor>> {
+    let files = if path.is_dir() {
+        weight_files(path)?
+    } else {
+        vec![path.to_path_buf()]
+    };
+    let mut all = HashMap::new();
+    for f in files {
+        let t = candle_core::safetensors::load(&f, &Device::Cpu)
+            .map_err(|e| ck(&f, format!("cannot read safetensors: {e}")))?;
+        for (k, v) in t {
+            if all.insert(k.clone(), v).is_some() {
+                return Err(ck(&f, format!("tensor `{k}` is in two shards")));
+            }
+        }
+    }
+    Ok(all)
+}
+
+/// The config of a checkpoint directory with the action-expert settings filled from `model`
+/// (the model config's `dit:`); `config.json` wins where `model` is `None`.
+pub fn resolve_config(dir: &Path, model: Option<&GeActDitConfig>) -> Result<GeActDitConfig> {
+    let file = read_config(dir)?;
+    let cfg = match model {
+        Some(m) => {
+            let merged = file.with_action_settings(m).map_err(|e| {
+                WamError::Config(format!(
+                    "{}/config.json vs the model config: {e}",
+                    dir.display()
+                ))
+            })?;
+            // the rest of the architecture must agree too
+            let mut a = merged.clone();
+            let mut b = m.clone();
+            a.other.clear();
+            b.other.clear();
+            b.action_out_channels = b.action_out_channels.or(a.action_out_channels);
+            a.action_out_channels = a.action_out_channels.or(b.action_out_channels);
+            if a != b {
+                return Err(WamError::Config(format!(
+                    "{}/config.json describes another model than the model config:\n  config.json: {}\n  model config: {}",
+                    dir.display(),
+                    serde_json::to_string(&a).unwrap_or_default(),
+                    serde_json::to_string(&b).unwrap_or_default()
+                )));
+            }
+            merged
+        }
+        None => file,
+    };
+    cfg.validate()
+        .map_err(|e| WamError::Config(format!("{}/config.json: {e}", dir.display())))?;
+    Ok(cfg)
+}
+
+/// Load a diffusers GE-Act transformer directory (strict keys).
+pub fn load_dir(
+    dir: &Path,
+    model: Option<&GeActDitConfig>,
+    device: &Device,
+    dtype: DType,
+) -> Result<GeActDit> {
+    let cfg = resolve_config(dir, model)?;
+    let tensors = read_tensors(dir)?;
+    GeActDit::from_tensors(&cfg, tensors, &dir.display().to_string(), device, dtype)
+}
+
+/// Write `config.json` (the reference's keys plus the action-expert settings) and
+/// `diffusion_pytorch_model.safetensors` (metadata `{"format": "pt"}`) into `dir`, each under a
+/// temporary name first.
+pub fn save_dir(
+    cfg: &GeActDitConfig,
+    tensors: &BTreeMap<String, Tensor>,
+    dir: &Path,
+) -> Result<()> {
+    std::fs::create_dir_all(dir).map_err(|e| io(dir, e))?;
+    let mut c = cfg.clone();
+    c.other
+        .entry("_class_name".into())
+        .or_insert_with(|| "LTXVideoTransformer3DModel".into());
+    c.other
+        .entry("_diffusers_version".into())
+        .or_insert_with(|| "0.32.0".into());
+    let text = serde_json::to_string_pretty(&c).map_err(|e| WamError::Config(e.to_string()))?;
+    let cp = dir.join("config.json");
+    let tmp = dir.join(".config.json.partial");
+    std::fs::write(&tmp, text).map_err(|e| io(&tmp, e))?;
+    std::fs::rename(&tmp, &cp).map_err(|e| io(&cp, e))?;
+    let wp = dir.join(WEIGHTS);
+    let tmp = dir.join(format!(".{WEIGHTS}.partial"));
+    let cpu: Vec<(String, Tensor)> = tensors
+        .iter()
+        .map(|(k, t)| Ok((k.clone(), t.to_device(&Device::Cpu)?)))
+        .collect::<Result<_>>()?;
+    let meta: HashMap<String, String> = [("format".to_string(), "pt".to_string())].into();
+    safetensors::tensor::serialize_to_file(
+        cpu.iter().map(|(k, t)| (k.as_str(), t)),
+        Some(meta),
+        &tmp,
+    )
+    .map_err(|e| ck(&tmp, e.to_string()))?;
+    std::fs::rename(&tmp, &wp).map_err(|e| io(&wp, e))?;
+    Ok(())
+}

@@ -1,0 +1,18 @@
+//! GE-Act (AgibotTech/Genie-Envisioner at commit 7e007c7, "GE-Act": the LTX-Video 2B
+//! multi-view video DiT plus a 160 M action expert of the same depth whose layer ℓ
+//! cross-attends to video layer ℓ), specified in shared/geact/ARCHITECTURE.md.
+//!
+//! - [`config`]: the DiT's diffusers `config.json` plus the action-expert settings, the key list.
+//! - [`tables`]: the float32 RoPE and timestep tables, bit-exact to the reference's.
+//! - [`checkpoint`]: the diffusers directory format, strict keys, export back to it.
+//! - [`fixture`]: the reference's fixture cases, run by `robust-wam parity`.
+//! - [`model`]: the video blocks, the action expert, the joint forward and the video cache.
+
+pub mod checkpoint;
+pub mod config;
+pub mod fixture;
+pub mod model;
+pub mod tables;
+
+pub use config::GeActDitConfig;
+pub use model::{ActionInputs, ActionOutput, GeActDit, VideoCache, VideoInputs};
