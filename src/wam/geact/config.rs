@@ -261,7 +261,7 @@ impl GeActDitConfig {
                 self.dim()
             ));
         }
-        if self.dim() % 2 != 0 || self.action_dim_model() % 2 != 0 {
+        if !self.dim().is_multiple_of(2) || !self.action_dim_model().is_multiple_of(2) {
             return bad(format!(
                 "the widths D {} and Da {} must be even (RoPE pairs)",
                 self.dim(),

@@ -15,4 +15,4 @@ pub mod model;
 pub mod tables;
 
 pub use config::GeActDitConfig;
-pub use model::{ActionInputs, ActionOutput, GeActDit, VideoCache, VideoInputs};
+pub use model::{ActionInputs, ActionOutput, ExtraTokens, GeActDit, VideoCache, VideoInputs};

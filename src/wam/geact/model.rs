@@ -212,7 +212,7 @@ impl VideoBlock {
             attn2: Attn::new(vb.pp("attn2"), d, d, cfg.num_attention_heads)?,
             ff: Ff::new(vb.pp("ff"), d)?,
             eps: cfg.norm_eps,
-            cross_view: index % 3 == 0,
+            cross_view: index.is_multiple_of(3),
         })
     }
 
@@ -341,10 +341,19 @@ pub struct ActionInputs<'a> {
     pub timestep: &'a [f32],
     /// `[B, 1, a]` history state token, or `None`.
     pub state: Option<&'a Tensor>,
-    /// `[B or 1, K, Da]` extra tokens prepended after `action_proj_in`, with their RoPE
-    /// positions (GE-Act's own positions: the state holds 0, action step k holds k; `None` =
-    /// identity rotation) and timesteps (`B` values).
-    pub extra: Option<(&'a Tensor, &'a [Option<f32>], &'a [f32])>,
+    /// Extra tokens prepended after `action_proj_in`.
+    pub extra: Option<ExtraTokens<'a>>,
+}
+
+/// Extra action-stream tokens (Robust-WAM's queries) in GE-Act's own terms.
+#[derive(Debug, Clone, Copy)]
+pub struct ExtraTokens<'a> {
+    /// `[B or 1, K, Da]` token values.
+    pub tokens: &'a Tensor,
+    /// RoPE positions (the state holds 0, action step k holds k; `None` = identity). K values.
+    pub positions: &'a [Option<f32>],
+    /// Each sample's timestep for the extra tokens. B values.
+    pub timesteps: &'a [f32],
 }
 
 /// What the video stream hands the action expert: per layer the cross-attention keys/values.
@@ -648,7 +657,12 @@ impl GeActDit {
         let da = self.cfg.action_dim_model();
         let mut k = 0;
         let mut times: Vec<f32> = Vec::new();
-        if let Some((q, qpos, qt)) = a.extra {
+        if let Some(ExtraTokens {
+            tokens: q,
+            positions: qpos,
+            timesteps: qt,
+        }) = a.extra
+        {
             let (qb, qk, qd) = q.dims3()?;
             if qd != da || (qb != 1 && qb != b) || qpos.len() != qk || qt.len() != b {
                 return Err(WamError::Input(format!(
