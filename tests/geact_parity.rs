@@ -34,3 +34,18 @@ fn run(case: &str) {
 fn joint_forward() {
     run("joint_forward");
 }
+
+#[test]
+fn training_loss() {
+    run("training_loss");
+}
+
+#[test]
+fn robust_training_loss() {
+    run("robust_training_loss");
+}
+
+#[test]
+fn action_sampling() {
+    run("action_sampling");
+}

@@ -24,6 +24,7 @@ use std::collections::{BTreeMap, HashMap};
 use candle_core::backprop::GradStore;
 use candle_core::{Tensor, Var};
 use rand::rngs::StdRng;
+use rand::Rng;
 
 /// Errors of the WAM families (config, checkpoints, inputs).
 #[derive(Debug, thiserror::Error)]
@@ -65,6 +66,20 @@ pub enum WamError {
 
 /// Result with [`WamError`].
 pub type Result<T> = std::result::Result<T, WamError>;
+
+/// A standard normal draw (Box–Muller) from a seeded RNG.
+pub fn normal(rng: &mut StdRng) -> f32 {
+    let u1: f64 = rng.gen::<f64>().max(1e-300);
+    let u2: f64 = rng.gen::<f64>();
+    ((-2.0 * u1.ln()).sqrt() * (2.0 * std::f64::consts::PI * u2).cos()) as f32
+}
+
+/// A `[shape]` f32 tensor of standard normal draws from a seeded RNG (row-major order).
+pub fn randn(rng: &mut StdRng, shape: &[usize], dev: &candle_core::Device) -> Result<Tensor> {
+    let n: usize = shape.iter().product();
+    let v: Vec<f32> = (0..n).map(|_| normal(rng)).collect();
+    Ok(Tensor::from_vec(v, shape.to_vec(), dev)?)
+}
 
 /// Compare tensors against the expected key → shape list; every difference is one line of the
 /// error (missing, unexpected, mis-shaped).

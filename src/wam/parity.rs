@@ -19,8 +19,20 @@ pub struct Comparison {
     pub pass: bool,
 }
 
-/// Compare two tensors of the same shape (as float64).
+/// Compare two tensors of the same shape (as float64), atol = rtol = `tol`.
 pub fn compare(name: &str, ours: &Tensor, reference: &Tensor, tol: f64) -> Result<Comparison> {
+    compare_with(name, ours, reference, tol, tol)
+}
+
+/// Compare two tensors of the same shape (as float64): pass where
+/// `|ours − ref| ≤ atol + rtol·|ref|` everywhere (`torch.allclose`).
+pub fn compare_with(
+    name: &str,
+    ours: &Tensor,
+    reference: &Tensor,
+    atol: f64,
+    rtol: f64,
+) -> Result<Comparison> {
     if ours.dims() != reference.dims() {
         return Err(WamError::Input(format!(
             "{name}: shape {:?}, reference {:?}",
@@ -38,7 +50,7 @@ pub fn compare(name: &str, ours: &Tensor, reference: &Tensor, tol: f64) -> Resul
     let mut pass = true;
     for (x, y) in a.iter().zip(&b) {
         let d = (x - y).abs();
-        if d.is_nan() || d > tol + tol * y.abs() {
+        if d.is_nan() || d > atol + rtol * y.abs() {
             pass = false;
         }
         max_abs = max_abs.max(if d.is_nan() { f64::INFINITY } else { d });

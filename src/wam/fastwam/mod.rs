@@ -844,12 +844,7 @@ fn masked_mean(e: &Tensor, valid: &[f32], b: usize, n: usize, dev: &Device) -> R
     Ok((e.mul(&m)?.sum(1)? / den)?)
 }
 
-/// A standard normal draw (Box–Muller) from a seeded RNG.
-pub fn normal(rng: &mut StdRng) -> f32 {
-    let u1: f64 = rng.gen::<f64>().max(1e-300);
-    let u2: f64 = rng.gen::<f64>();
-    ((-2.0 * u1.ln()).sqrt() * (2.0 * std::f64::consts::PI * u2).cos()) as f32
-}
+pub use crate::wam::normal;
 
 fn randn(rng: &mut StdRng, shape: &[usize], dev: &Device) -> Result<Tensor> {
     let n: usize = shape.iter().product();

@@ -10,7 +10,9 @@ use candle_core::{DType, Device, Tensor};
 
 use super::config::GeActDitConfig;
 use super::model::{ActionInputs, GeActDit, VideoInputs};
-use crate::wam::parity::{compare, Comparison};
+use super::wam::{GeAct, GeActBatch, GeActConfig, GeActDraws, GeActObservation};
+use crate::wam::parity::{compare, compare_with, Comparison};
+use crate::wam::WorldActionModel;
 use crate::wam::{Result, WamError};
 
 /// The case names, in the order `parity --case all` runs them.
@@ -78,8 +80,14 @@ impl GeActFixture {
 
     /// A `dims` entry of the JSON.
     pub fn dim(&self, key: &str) -> Result<usize> {
-        self.json["dims"][key]
-            .as_u64()
+        let dims = &self.json["dims"];
+        // `action_sampling` spells P as `n_prev`
+        let v = if key == "P" && dims.get("P").is_none() {
+            &dims["n_prev"]
+        } else {
+            &dims[key]
+        };
+        v.as_u64()
             .map(|v| v as usize)
             .ok_or_else(|| WamError::Config(format!("fixture {}: no dims.{key}", self.name)))
     }
@@ -189,11 +197,273 @@ pub fn run_joint_forward(fx: &GeActFixture, tol: f64) -> Result<Vec<Comparison>>
     Ok(out)
 }
 
+/// Gradient tolerances of the fixture README: atol 1e-5, rtol 1e-3.
+pub const GRAD_ATOL: f64 = 1e-5;
+/// See [`GRAD_ATOL`].
+pub const GRAD_RTOL: f64 = 1e-3;
+
+impl GeActFixture {
+    /// The recipe around the fixture's DiT (LIBERO's YAML with the fixture's overrides).
+    pub fn geact_config(&self) -> Result<GeActConfig> {
+        let ov = &self.json["overrides"];
+        Ok(GeActConfig {
+            dit: self.dit_config()?,
+            n_previous: self.dim("P")?,
+            chunk: ov["chunk"].as_u64().unwrap_or(9) as usize,
+            action_chunk: self.dim("T")?,
+            action_dim: 7,
+            add_state: true,
+            noise_to_first_frame: ov["noise_to_first_frame"].as_f64().unwrap_or(0.01) as f32,
+            caption_dropout_p: ov["caption_dropout_p"].as_f64().unwrap_or(0.0) as f32,
+            num_inference_steps: 10,
+            text_len: self.dim("L").unwrap_or(6),
+            num_train_timesteps: 1000,
+            latent_grid: [self.dim("h")?, self.dim("w")?],
+            num_views: self.dim("V")?,
+            gradient_checkpointing: false,
+        })
+    }
+
+    /// The fixture DiT wrapped with its recipe.
+    pub fn geact(&self, dtype: DType) -> Result<GeAct> {
+        GeAct::new(self.model(dtype)?, &self.geact_config()?)
+    }
+
+    /// The training batch and draws of `training_loss` / `robust_training_loss`.
+    pub fn training_inputs(&self) -> Result<(GeActBatch, GeActDraws)> {
+        let t = self.dim("T")?;
+        let acts = self.get("input.actions")?;
+        let n = acts.dim(1)?;
+        let batch = GeActBatch {
+            mem_latents: self.get("input.mem_latents")?.clone(),
+            actions: acts.narrow(1, n - t, t)?,
+            state: Some(self.get("input.state")?.clone()),
+            text: self.get("input.prompt_embeds")?.clone(),
+            text_mask: self.get("input.prompt_attention_mask")?.clone(),
+            uncond_text: Some(self.get("input.uncond_prompt_embeds")?.clone()),
+            n_view: self.dim("V")?,
+        };
+        let draws = GeActDraws {
+            u_caption: self.f32s("input.u_caption_dropout")?,
+            u_timestep: self.f32s("input.u_timestep")?,
+            noise_actions: self.get("input.noise_actions")?.clone(),
+            r_memory: self.f32s("input.r_memory_noise")?[0],
+            noise_video: self.get("input.noise_video")?.clone(),
+        };
+        Ok((batch, draws))
+    }
+}
+
+/// Every trainable tensor's gradient against `grad.<key>` (a tensor outside the graph compares
+/// as zeros, as the fixture stores it), and the global norm over them.
+pub fn compare_grads(
+    fx: &GeActFixture,
+    vars: &[(String, candle_core::Var)],
+    grads: &candle_core::backprop::GradStore,
+    out: &mut Vec<Comparison>,
+) -> Result<f64> {
+    let mut sq = 0f64;
+    for (k, v) in vars {
+        let want = fx.get(&format!("grad.{k}"))?;
+        let g = match grads.get(v.as_tensor()) {
+            Some(g) => g.clone(),
+            None => want.zeros_like()?,
+        };
+        sq += g
+            .to_dtype(DType::F64)?
+            .sqr()?
+            .sum_all()?
+            .to_scalar::<f64>()?;
+        out.push(compare_with(
+            &format!("grad.{k}"),
+            &g,
+            want,
+            GRAD_ATOL,
+            GRAD_RTOL,
+        )?);
+    }
+    Ok(sq.sqrt())
+}
+
+/// `training_loss`: one `Trainer.train()` step (loss, noisy inputs, every gradient).
+pub fn run_training_loss(fx: &GeActFixture, tol: f64) -> Result<Vec<Comparison>> {
+    let model = fx.geact(DType::F32)?;
+    let (batch, draws) = fx.training_inputs()?;
+    let o = model.training_loss(&batch, &draws, None)?;
+    let grads = o.loss.backward()?;
+    let mut out = vec![];
+    let t_a: Vec<f32> = o
+        .sigma_t
+        .iter()
+        .flat_map(|s| std::iter::repeat_n(s.1, model.action_horizon()))
+        .collect();
+    let t_a = Tensor::from_vec(t_a, (o.sigma_t.len(), model.action_horizon()), &fx.device)?;
+    let t_ref = fx
+        .get("intermediate.action_timestep")?
+        .to_dtype(DType::F32)?;
+    out.push(compare("intermediate.action_timestep", &t_a, &t_ref, 0.0)?);
+    check_all(
+        &mut out,
+        fx,
+        &[
+            ("output.loss", &o.loss),
+            ("intermediate.noisy_latents", &o.noisy_latents),
+            ("intermediate.noisy_actions", &o.noisy_actions),
+            ("intermediate.pred_action", &o.pred_action),
+        ],
+        tol,
+    )?;
+    let gn = compare_grads(fx, &model.trainable_vars(), &grads, &mut out)?;
+    let gn = Tensor::new(gn as f32, &fx.device)?;
+    out.push(compare(
+        "output.grad_global_norm",
+        &gn,
+        fx.get("output.grad_global_norm")?,
+        tol,
+    )?);
+    Ok(out)
+}
+
+/// `robust_training_loss`: the same step with K = 6 queries and the alignment head, run through
+/// the Robust-WAM stage ([`crate::robust::training_step`]).
+pub fn run_robust_training_loss(fx: &GeActFixture, tol: f64) -> Result<Vec<Comparison>> {
+    use crate::robust::{self, RobustParams};
+    let wrap = |e: robust::RobustError| WamError::Input(e.to_string());
+    let model = fx.geact(DType::F32)?;
+    let cfg = robust::fixture::case_config(&fx.json).map_err(wrap)?;
+    cfg.validate().map_err(wrap)?;
+    // FastWAM-style 0-indexed steps τ_j − 1 → GE-Act positions τ_j behind the state
+    let want: Vec<f64> = fx.json["robust_wam"]["query_rope_positions"]
+        .as_array()
+        .map(|a| a.iter().filter_map(|v| v.as_f64()).collect())
+        .unwrap_or_default();
+    let ours: Vec<f64> = cfg
+        .query_positions(model.action_horizon())
+        .iter()
+        .map(|p| p.unwrap_or(f64::NAN) + 1.0)
+        .collect();
+    if ours != want {
+        return Err(WamError::Input(format!(
+            "query RoPE positions {ours:?} differ from the reference's {want:?}"
+        )));
+    }
+    let mut tensors = std::collections::BTreeMap::new();
+    for k in [
+        robust::KEY_QUERIES,
+        robust::KEY_HEAD_WEIGHT,
+        robust::KEY_HEAD_BIAS,
+    ] {
+        tensors.insert(k.to_string(), fx.get(k)?.clone());
+    }
+    let params = RobustParams::from_tensors(&tensors, &cfg, model.action_width(), DType::F32)
+        .map_err(wrap)?;
+    let (batch, draws) = fx.training_inputs()?;
+    let targets = fx.get("input.targets")?;
+    let step = robust::training_step(&model, &cfg, Some(&params), &batch, &draws, Some(targets))
+        .map_err(wrap)?;
+    let mut out = vec![];
+    let la = step.loss_align.clone().expect("K > 0");
+    let action = step
+        .streams
+        .iter()
+        .find(|(n, _)| *n == "action")
+        .map(|(_, t)| t.clone())
+        .ok_or_else(|| WamError::Input("no action loss".into()))?;
+    let cos = step.cos.clone().expect("K > 0");
+    check_all(
+        &mut out,
+        fx,
+        &[
+            ("output.loss_total", &step.loss_total),
+            ("output.loss_action", &action),
+            ("output.loss_align", &la),
+            ("output.cos_per_query", &cos),
+            ("output.pred_action", &step.pred_action),
+        ],
+        tol,
+    )?;
+    let h_ref = fx.get("intermediate.query_out")?;
+    let a = params.align(h_ref, targets)?;
+    out.push(compare(
+        "intermediate.align_pred",
+        &a.pred,
+        fx.get("intermediate.align_pred")?,
+        tol,
+    )?);
+    let mut vars = model.trainable_vars();
+    vars.extend(params.named_vars());
+    let gn = compare_grads(fx, &vars, &step.grads, &mut out)?;
+    let gn = Tensor::new(gn as f32, &fx.device)?;
+    out.push(compare(
+        "output.grad_global_norm",
+        &gn,
+        fx.get("output.grad_global_norm")?,
+        tol,
+    )?);
+    Ok(out)
+}
+
+/// `action_sampling`: the sampler from the stored normalised memory latents (the VAE part of
+/// the case is `vae_encode`'s), every step's input and velocity, the video cache, the chunk.
+pub fn run_action_sampling(fx: &GeActFixture, tol: f64) -> Result<Vec<Comparison>> {
+    let model = fx.geact(DType::F32)?;
+    let v = fx.dim("V")?;
+    let p = fx.dim("P")?;
+    // the packed video tokens hold the normalised memory latents then the noise
+    let tokens = fx.get("intermediate.video_hidden_states")?; // [(B V), F·h·w, C]
+    let (bv, _s, c) = tokens.dims3()?;
+    let (h, w) = (fx.dim("h")?, fx.dim("w")?);
+    let hw = h * w;
+    let mem = tokens
+        .narrow(1, 0, p * hw)?
+        .reshape((bv, p, h, w, c))?
+        .permute((0, 4, 1, 2, 3))?
+        .contiguous()?;
+    let vn = fx.get("input.video_noise")?;
+    let fut = vn.dim(2)? - p;
+    let obs = GeActObservation {
+        mem_latents: mem,
+        video_noise: vn.narrow(2, p, fut)?.contiguous()?,
+        state: Some(fx.get("input.history_action_state")?.clone()),
+        text: fx.get("input.prompt_embeds")?.clone(),
+        text_mask: fx.get("input.prompt_attention_mask")?.clone(),
+        n_view: v,
+    };
+    let steps = fx.get("intermediate.timesteps")?.dim(0)?;
+    let (action, trace) = model.sample(&obs, fx.get("input.action_noise")?, steps, None)?;
+    let mut out = vec![];
+    let mut pairs: Vec<(String, Tensor)> = vec![("output.action".into(), action)];
+    for (i, (x, vel)) in trace.into_iter().enumerate() {
+        pairs.push((format!("intermediate.step{i}.action_in"), x));
+        pairs.push((format!("intermediate.step{i}.velocity"), vel));
+    }
+    let refs: Vec<(&str, &Tensor)> = pairs.iter().map(|(n, t)| (n.as_str(), t)).collect();
+    check_all(&mut out, fx, &refs, tol)?;
+    let (sig, ts) = super::wam::sampling_sigmas(steps, 1000);
+    let n = sig.len();
+    out.push(compare(
+        "intermediate.sigmas",
+        &Tensor::from_vec(sig, n, &fx.device)?,
+        fx.get("intermediate.sigmas")?,
+        0.0,
+    )?);
+    out.push(compare(
+        "intermediate.timesteps",
+        &Tensor::from_vec(ts, steps, &fx.device)?,
+        fx.get("intermediate.timesteps")?,
+        0.0,
+    )?);
+    Ok(out)
+}
+
 /// Run one case by name.
 pub fn run_case(dir: &Path, case: &str, tol: f64, device: &Device) -> Result<Vec<Comparison>> {
     let fx = GeActFixture::load(dir, case, device)?;
     match case {
         "joint_forward" => run_joint_forward(&fx, tol),
+        "training_loss" => run_training_loss(&fx, tol),
+        "robust_training_loss" => run_robust_training_loss(&fx, tol),
+        "action_sampling" => run_action_sampling(&fx, tol),
         other => Err(WamError::Input(format!(
             "unknown GE-Act fixture case `{other}`; known: {CASES:?}"
         ))),

@@ -7,12 +7,16 @@
 //! - [`checkpoint`]: the diffusers directory format, strict keys, export back to it.
 //! - [`fixture`]: the reference's fixture cases, run by `robust-wam parity`.
 //! - [`model`]: the video blocks, the action expert, the joint forward and the video cache.
+//! - [`wam`]: the recipe config, the action training step, the sampler, the
+//!   [`crate::wam::WorldActionModel`] impl (Robust-WAM's queries as §15 places them).
 
 pub mod checkpoint;
 pub mod config;
 pub mod fixture;
 pub mod model;
 pub mod tables;
+pub mod wam;
 
 pub use config::GeActDitConfig;
 pub use model::{ActionInputs, ActionOutput, ExtraTokens, GeActDit, VideoCache, VideoInputs};
+pub use wam::{GeAct, GeActBatch, GeActConfig, GeActDraws, GeActObservation};
