@@ -114,7 +114,7 @@ impl GeActConfig {
         if self.n_previous == 0 || self.action_chunk == 0 || self.num_inference_steps == 0 {
             return bad("n_previous, action_chunk and num_inference_steps must be > 0".into());
         }
-        if (self.chunk.max(1) - 1) % 8 != 0 {
+        if !(self.chunk.max(1) - 1).is_multiple_of(8) {
             return bad(format!(
                 "chunk {}: the LTX VAE compresses time ×8 causally, so the clip must have 1 + 8k frames",
                 self.chunk
