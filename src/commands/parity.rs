@@ -26,12 +26,16 @@ use crate::wam::fastwam::fixture::{run_case_on, Comparison, CASES};
 #[derive(Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum)]
 pub enum Family {
     /// umT5 when the directory holds `cases.safetensors`, `model.safetensors`, `prompts.json`
-    /// and `tokenizer/`, FastWAM otherwise.
+    /// and `tokenizer/`; GE-Act when `checkpoint/config.json` names
+    /// `LTXVideoTransformer3DModel`; FastWAM otherwise.
     Auto,
     /// FastWAM / Robust-WAM cases (`fastwam_weights.safetensors`, `<case>.json`, ...).
     Fastwam,
     /// The umT5 text-encoder fixture.
     Umt5,
+    /// GE-Act cases (`checkpoint/` written by `LTXVideoTransformer3DModel.save_pretrained`,
+    /// `<case>.json`, `<case>.safetensors`).
+    Geact,
 }
 
 /// Arguments of `robust-wam parity`.
@@ -46,11 +50,14 @@ pub struct ParityArgs {
     #[arg(long, value_enum, default_value_t = Family::Auto)]
     pub family: Family,
     /// Case. FastWAM: mot_forward, training_loss, action_sampling, vae_encode,
-    /// robust_training_loss, robust_ablation_no_temporal_pe. umT5: pad128, short, long,
-    /// prompts, buckets, cache. `all` runs every built case of the family.
+    /// robust_training_loss, robust_ablation_no_temporal_pe. GE-Act: joint_forward,
+    /// training_loss, robust_training_loss, action_sampling (`all`: those whose files are
+    /// present). umT5: pad128, short, long, prompts, buckets, cache. `all` runs every built
+    /// case of the family.
     #[arg(long, default_value = "all")]
     pub case: String,
-    /// FastWAM: atol = rtol. umT5: the absolute tolerance of the f32 outputs.
+    /// FastWAM, GE-Act: atol = rtol of the outputs (GE-Act's gradients: atol 1e-5, rtol 1e-3,
+    /// the fixture README's). umT5: the absolute tolerance of the f32 outputs.
     #[arg(long, default_value_t = 1e-4)]
     pub tolerance: f64,
     /// umT5 only: the absolute tolerance of the bf16 encoder against the reference's bf16
@@ -68,10 +75,13 @@ pub struct ParityArgs {
 
 /// Run the command.
 pub fn run(args: ParityArgs) -> anyhow::Result<()> {
-    let umt5 = match args.family {
-        Family::Umt5 => true,
-        Family::Fastwam => false,
-        Family::Auto => is_umt5_fixture(&args.fixture_dir),
+    let family = match args.family {
+        Family::Auto if is_umt5_fixture(&args.fixture_dir) => Family::Umt5,
+        Family::Auto if crate::wam::geact::fixture::is_geact_fixture(&args.fixture_dir) => {
+            Family::Geact
+        }
+        Family::Auto => Family::Fastwam,
+        f => f,
     };
     let device = parse_device(&args.device)?;
     println!(
@@ -79,10 +89,10 @@ pub fn run(args: ParityArgs) -> anyhow::Result<()> {
         device_label(&device),
         kernels::describe(&device)
     );
-    if umt5 {
-        run_umt5(&args, &device)
-    } else {
-        run_fastwam(&args, &device)
+    match family {
+        Family::Umt5 => run_umt5(&args, &device),
+        Family::Geact => run_geact(&args, &device),
+        _ => run_fastwam(&args, &device),
     }
 }
 
@@ -95,22 +105,60 @@ fn device_label(device: &Device) -> String {
     }
 }
 
+fn run_geact(args: &ParityArgs, device: &Device) -> anyhow::Result<()> {
+    use crate::wam::geact::fixture as gf;
+    let cases: Vec<&str> = if args.case == "all" {
+        gf::present_cases(&args.fixture_dir)
+    } else if gf::CASES.contains(&args.case.as_str()) {
+        vec![args.case.as_str()]
+    } else {
+        anyhow::bail!(
+            "unknown GE-Act parity case `{}`; known: {}, all",
+            args.case,
+            gf::CASES.join(", ")
+        )
+    };
+    if cases.is_empty() {
+        anyhow::bail!(
+            "{} holds none of the GE-Act cases ({})",
+            args.fixture_dir.display(),
+            gf::CASES.join(", ")
+        );
+    }
+    println!("GE-Act fixture {}", args.fixture_dir.display());
+    report_cases(args, &cases, |case| {
+        gf::run_case(&args.fixture_dir, case, args.tolerance, device).map_err(anyhow::Error::from)
+    })
+}
+
 fn run_fastwam(args: &ParityArgs, device: &Device) -> anyhow::Result<()> {
     let cases: Vec<&str> = if args.case == "all" {
         CASES.iter().chain(ROBUST_CASES).copied().collect()
     } else {
         vec![args.case.as_str()]
     };
-    let mut failed = vec![];
-    for case in cases {
-        let res = if ROBUST_CASES.contains(&case) {
+    report_cases(args, &cases, |case| {
+        if ROBUST_CASES.contains(&case) {
             crate::robust::fixture::run_case_on(&args.fixture_dir, case, args.tolerance, device)
                 .map_err(anyhow::Error::from)
         } else {
             run_case_on(&args.fixture_dir, case, args.tolerance, device)
                 .map_err(anyhow::Error::from)
         }
-        .with_context(|| format!("parity case `{case}` in {}", args.fixture_dir.display()))?;
+    })
+}
+
+/// Run `cases` through `run` and print each one's table; an error when any tensor is outside
+/// its tolerance.
+fn report_cases(
+    args: &ParityArgs,
+    cases: &[&str],
+    run: impl Fn(&str) -> anyhow::Result<Vec<Comparison>>,
+) -> anyhow::Result<()> {
+    let mut failed = vec![];
+    for &case in cases {
+        let res = run(case)
+            .with_context(|| format!("parity case `{case}` in {}", args.fixture_dir.display()))?;
         println!("case {case} (tolerance {:.0e}):", args.tolerance);
         println!(
             "  {:<52} {:>8} {:>11} {:>11}  ok",

@@ -23,6 +23,25 @@ pub const CASES: &[&str] = &[
     "action_sampling",
 ];
 
+/// True when `dir/checkpoint/config.json` is a GE-Act (LTX-Video transformer) config.
+pub fn is_geact_fixture(dir: &Path) -> bool {
+    std::fs::read_to_string(dir.join("checkpoint/config.json"))
+        .map(|t| t.contains("LTXVideoTransformer3DModel"))
+        .unwrap_or(false)
+}
+
+/// The cases whose `<case>.json` and `<case>.safetensors` are in `dir`.
+pub fn present_cases(dir: &Path) -> Vec<&'static str> {
+    CASES
+        .iter()
+        .copied()
+        .filter(|c| {
+            dir.join(format!("{c}.json")).is_file()
+                && dir.join(format!("{c}.safetensors")).is_file()
+        })
+        .collect()
+}
+
 /// A loaded GE-Act fixture case.
 pub struct GeActFixture {
     /// Case name.
