@@ -3,7 +3,8 @@
 //! A few hot paths have hand-written kernels that only run on CPU f32 (they read the tensor's
 //! host slice and parallelise with rayon):
 //! - [`super::gelu::gelu_tanh`]: fused tanh-GELU forward and backward (FastWAM's FFNs);
-//! - the Wan2.2 VAE's im2col + GEMM `conv3d` / `conv2d` (`wam::fastwam::vae`);
+//! - the video VAEs' im2col + GEMM `conv3d` / `conv2d` (`super::conv`, used by the Wan2.2
+//!   VAE in `wam::fastwam::vae` and the LTX-Video VAE in `wam::geact::vae`);
 //! - the DINOv3 teacher's fused LayerNorm, attention, bias + activation and LayerScale
 //!   residual kernels (`teacher::cpu`).
 //!

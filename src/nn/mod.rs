@@ -10,10 +10,12 @@
 //! - [`attention`]: scaled dot-product attention with the mask passed as a value.
 //! - [`embed`]: the sinusoidal timestep embedding.
 //! - [`gelu`]: the tanh-approximation GELU with a fused backward (CPU f32).
+//! - [`conv`]: the frozen VAEs' 3-D convolution (CPU im2col + GEMM, per-tap conv2d elsewhere).
 //! - [`kernels`]: where every CPU fast kernel is chosen over its device-generic path, and the
 //!   switch that forces the generic path (`ROBUST_WAM_GENERIC_KERNELS=1`).
 
 pub mod attention;
+pub mod conv;
 pub mod embed;
 pub mod gelu;
 pub mod kernels;

@@ -22,7 +22,7 @@ pub mod config;
 pub mod encoder;
 pub mod fixture;
 pub mod pipeline;
-mod streamed;
+pub(crate) mod streamed;
 pub mod tokenizer;
 pub mod weights;
 

@@ -16,6 +16,7 @@
 
 pub mod fastwam;
 pub mod flow_matching;
+pub mod geact;
 
 use candle_core::backprop::GradStore;
 use candle_core::{Tensor, Var};
