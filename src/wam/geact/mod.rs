@@ -7,6 +7,8 @@
 //! - [`checkpoint`]: the diffusers directory format, strict keys, export back to it.
 //! - [`fixture`]: the reference's fixture cases, run by `robust-wam parity`.
 //! - [`model`]: the video blocks, the action expert, the joint forward and the video cache.
+//! - [`vae`]: the LTX-Video VAE encoder that turns memory frames and the future clip into the
+//!   DiT's normalised latents (§10).
 //! - [`wam`]: the recipe config, the action training step, the sampler, the
 //!   [`crate::wam::WorldActionModel`] impl (Robust-WAM's queries as §15 places them).
 
@@ -15,6 +17,7 @@ pub mod config;
 pub mod fixture;
 pub mod model;
 pub mod tables;
+pub mod vae;
 pub mod wam;
 
 pub use config::GeActDitConfig;
