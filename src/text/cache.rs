@@ -197,6 +197,23 @@ pub fn write_cache_safetensors(
     emb: &TextEmbedding,
     prompt: &str,
 ) -> Result<(), TextError> {
+    write_safetensors_with_meta(
+        path,
+        emb,
+        &[
+            ("format", "fastwam-text-embedding"),
+            ("prompt", prompt),
+            ("n_valid", &emb.n_valid().to_string()),
+        ],
+    )
+}
+
+/// `context` + `mask` (BOOL) with the metadata `meta`, written atomically.
+pub(crate) fn write_safetensors_with_meta(
+    path: &Path,
+    emb: &TextEmbedding,
+    meta: &[(&str, &str)],
+) -> Result<(), TextError> {
     emb.check(path)?;
     let bad = |msg: String| TextError::Cache {
         path: path.to_path_buf(),
@@ -221,13 +238,10 @@ pub fn write_cache_safetensors(
                 .map_err(|e| bad(e.to_string()))?,
         ),
     ];
-    let meta: std::collections::HashMap<String, String> = [
-        ("format".to_string(), "fastwam-text-embedding".to_string()),
-        ("prompt".to_string(), prompt.to_string()),
-        ("n_valid".to_string(), emb.n_valid().to_string()),
-    ]
-    .into_iter()
-    .collect();
+    let meta: std::collections::HashMap<String, String> = meta
+        .iter()
+        .map(|(k, v)| (k.to_string(), v.to_string()))
+        .collect();
     let bytes = safetensors::serialize(views, Some(meta)).map_err(|e| bad(e.to_string()))?;
     let name = path
         .file_name()
@@ -235,6 +249,21 @@ pub fn write_cache_safetensors(
         .unwrap_or("cache.safetensors");
     write_atomic(path, &format!(".{name}.tmp.{}", tmp_suffix()), &bytes)
         .map_err(|e| bad(format!("cannot write: {e}")))
+}
+
+/// The `format` metadata of a safetensors cache file (`None` when it has none).
+pub(crate) fn safetensors_format(path: &Path) -> Result<Option<String>, TextError> {
+    let bad = |msg: String| TextError::Cache {
+        path: path.to_path_buf(),
+        msg,
+    };
+    let bytes = std::fs::read(path).map_err(|e| bad(format!("cannot read: {e}")))?;
+    let (_, meta) = safetensors::SafeTensors::read_metadata(&bytes)
+        .map_err(|e| bad(format!("not a safetensors file: {e}")))?;
+    Ok(meta
+        .metadata()
+        .as_ref()
+        .and_then(|m| m.get("format").cloned()))
 }
 
 /// Read the safetensors twin written by [`write_cache_safetensors`].

@@ -1,4 +1,9 @@
 //! Encoder hyper-parameters, in Wan's own argument names (`WanTextEncoder(vocab, dim, ...)`).
+//!
+//! One struct serves both encoders of the crate: umT5 (FastWAM, one relative-position bias table
+//! per block) and T5 v1.1 (GE-Act / LTX-Video's `google/t5-v1_1-xxl` encoder, one table in block
+//! 0 shared by every block). [`Umt5Config::shared_pos`] is the only architectural difference;
+//! [`EncoderFamily`] names it.
 
 use serde::{Deserialize, Serialize};
 
@@ -46,9 +51,45 @@ fn default_eps() -> f64 {
     1e-6
 }
 
-/// transformers' `UMT5Config` fields we read (the rest of the file is ignored).
+/// The two encoder families a [`Umt5Config`] describes.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum EncoderFamily {
+    /// umT5 (`model_type: "umt5"`): a bias table per block (FastWAM's text encoder).
+    Umt5,
+    /// T5 v1.1 (`model_type: "t5"`): one bias table, block 0's, shared by all blocks (GE-Act /
+    /// LTX-Video's text encoder).
+    T5,
+}
+
+impl EncoderFamily {
+    /// transformers' `model_type` of the family (`"umt5"` / `"t5"`).
+    pub fn model_type(self) -> &'static str {
+        match self {
+            EncoderFamily::Umt5 => "umt5",
+            EncoderFamily::T5 => "t5",
+        }
+    }
+
+    /// The family of a transformers `model_type`; `None` for any other model.
+    pub fn from_model_type(model_type: &str) -> Option<Self> {
+        match model_type {
+            "umt5" => Some(EncoderFamily::Umt5),
+            "t5" => Some(EncoderFamily::T5),
+            _ => None,
+        }
+    }
+}
+
+/// The same struct under the name GE-Act's side of the crate uses (T5 v1.1 configs are
+/// [`Umt5Config`]s with `shared_pos = true`, e.g. [`Umt5Config::xxl_v1_1`]).
+pub type T5Config = Umt5Config;
+
+/// transformers' `UMT5Config` / `T5Config` fields we read (the rest of the file is ignored).
 #[derive(Debug, Deserialize)]
 struct HfUmt5Config {
+    #[serde(default)]
+    model_type: Option<String>,
     vocab_size: usize,
     d_model: usize,
     d_kv: usize,
@@ -86,6 +127,33 @@ impl Umt5Config {
         }
     }
 
+    /// T5 v1.1-XXL's encoder (`google/t5-v1_1-xxl`, LTX-Video's `text_encoder/`, GE-Act's text
+    /// encoder): 24 layers, d_model 4096, 64 heads × 64, d_ff 10240, vocab 32128, one shared
+    /// bias table of 32 buckets (max distance 128), eps 1e-6.
+    pub fn xxl_v1_1() -> Self {
+        Self {
+            vocab: 32_128,
+            dim: 4096,
+            dim_attn: 4096,
+            dim_ffn: 10_240,
+            num_heads: 64,
+            num_layers: 24,
+            num_buckets: 32,
+            shared_pos: true,
+            max_dist: 128,
+            eps: 1e-6,
+        }
+    }
+
+    /// umT5 or T5 v1.1 (from [`Umt5Config::shared_pos`]).
+    pub fn family(&self) -> EncoderFamily {
+        if self.shared_pos {
+            EncoderFamily::T5
+        } else {
+            EncoderFamily::Umt5
+        }
+    }
+
     /// A tiny debug config (the parity fixture's shape: d 64, 4 heads, 2 layers, vocab 512).
     pub fn tiny() -> Self {
         Self {
@@ -120,8 +188,10 @@ impl Umt5Config {
     }
 
     /// Parse a config from JSON in any of three forms: Wan's argument names (this struct),
-    /// transformers' `UMT5Config` (`d_model`, `d_kv`, ...), or an object holding either under
-    /// `wan_text_encoder` / `hf_umt5` (the parity fixture's `config.json`).
+    /// transformers' `UMT5Config` or `T5Config` (`d_model`, `d_kv`, ...; `model_type: "t5"` gives
+    /// the shared bias table of T5 v1.1, `"umt5"` or no `model_type` one table per block), or an
+    /// object holding either under `wan_text_encoder` / `hf_umt5` (the umT5 parity fixture's
+    /// `config.json`).
     pub fn from_json_str(text: &str, origin: &str) -> Result<Self, TextError> {
         let bad = |msg: String| TextError::Config {
             origin: origin.to_string(),
@@ -136,11 +206,21 @@ impl Umt5Config {
         let cfg = if value.get("d_model").is_some() || value.get("hf_umt5").is_some() {
             let hf = value.get("hf_umt5").cloned().unwrap_or(value);
             let hf: HfUmt5Config = serde_json::from_value(hf)
-                .map_err(|e| bad(format!("not a transformers UMT5Config: {e}")))?;
+                .map_err(|e| bad(format!("not a transformers UMT5Config/T5Config: {e}")))?;
+            let family = match hf.model_type.as_deref() {
+                None => EncoderFamily::Umt5,
+                Some(m) => EncoderFamily::from_model_type(m).ok_or_else(|| {
+                    bad(format!(
+                        "model_type is {m:?}; this encoder reads \"umt5\" (FastWAM) or \"t5\" \
+                         (T5 v1.1, GE-Act / LTX-Video's text_encoder)"
+                    ))
+                })?,
+            };
             if let Some(proj) = hf.feed_forward_proj.as_deref() {
                 if proj != "gated-gelu" {
                     return Err(bad(format!(
-                        "feed_forward_proj is {proj:?}; FastWAM's umT5 is \"gated-gelu\""
+                        "feed_forward_proj is {proj:?}; umT5 and T5 v1.1 are \"gated-gelu\" \
+                         (the original T5's \"relu\" FFN is not supported)"
                     )));
                 }
             }
@@ -152,7 +232,7 @@ impl Umt5Config {
                 num_heads: hf.num_heads,
                 num_layers: hf.num_layers,
                 num_buckets: hf.relative_attention_num_buckets,
-                shared_pos: false,
+                shared_pos: family == EncoderFamily::T5,
                 max_dist: hf.relative_attention_max_distance,
                 eps: hf.layer_norm_epsilon,
             }
@@ -222,6 +302,32 @@ mod tests {
         let b = Umt5Config::from_json_str(wan, "wan").unwrap();
         assert_eq!(a, b);
         assert_eq!(a, Umt5Config::tiny());
+    }
+
+    #[test]
+    fn t5_v1_1_xxl_has_4_76b_params_and_reads_from_its_config_json() {
+        // transformers' T5EncoderModel(google/t5-v1_1-xxl) has 4,762,310,656 parameters.
+        assert_eq!(Umt5Config::xxl_v1_1().num_params(), 4_762_310_656);
+        // LTX-Video's text_encoder/config.json (fields that matter).
+        let hf = r#"{"architectures":["T5EncoderModel"],"model_type":"t5","d_ff":10240,
+            "d_kv":64,"d_model":4096,"dense_act_fn":"gelu_new","feed_forward_proj":"gated-gelu",
+            "is_gated_act":true,"layer_norm_epsilon":1e-06,"num_decoder_layers":24,
+            "num_heads":64,"num_layers":24,"relative_attention_max_distance":128,
+            "relative_attention_num_buckets":32,"tie_word_embeddings":false,
+            "torch_dtype":"bfloat16","vocab_size":32128}"#;
+        let c = Umt5Config::from_json_str(hf, "config.json").unwrap();
+        assert_eq!(c, T5Config::xxl_v1_1());
+        assert_eq!(c.family(), EncoderFamily::T5);
+        let relu = hf.replace("gated-gelu", "relu");
+        let e = Umt5Config::from_json_str(&relu, "c.json")
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("\"relu\""), "{e}");
+        let bert = hf.replace("\"t5\"", "\"bert\"");
+        let e = Umt5Config::from_json_str(&bert, "c.json")
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("\"bert\""), "{e}");
     }
 
     #[test]

@@ -1,9 +1,15 @@
-//! FastWAM's text encoder: umT5-XXL (`google/umt5-xxl` encoder, Wan's
-//! `models_t5_umt5-xxl-enc-bf16` checkpoint) in candle, its tokenizer wrapper, and the
-//! text-embedding cache files of FastWAM's `scripts/precompute_text_embeds.py`.
+//! The crate's two T5-family text encoders in candle, their tokenizer wrappers and
+//! text-embedding cache files:
 //!
-//! Paper: Xue et al., "mT5" / Chung et al., "UniMax" (umT5); the port follows Wan2.2's
-//! `wan/modules/t5.py` as vendored by FastWAM (`wan_video_text_encoder.py`).
+//! - FastWAM's umT5-XXL (`google/umt5-xxl` encoder, Wan's `models_t5_umt5-xxl-enc-bf16`
+//!   checkpoint) and the cache files of FastWAM's `scripts/precompute_text_embeds.py`.
+//!   Paper: Xue et al., "mT5" / Chung et al., "UniMax" (umT5); the port follows Wan2.2's
+//!   `wan/modules/t5.py` as vendored by FastWAM (`wan_video_text_encoder.py`).
+//! - GE-Act's T5 v1.1-XXL (`google/t5-v1_1-xxl` encoder, shipped as LTX-Video's
+//!   `text_encoder/` + `tokenizer/`), see [`t5`]. Paper: Raffel et al., "Exploring the Limits
+//!   of Transfer Learning with a Unified Text-to-Text Transformer" (T5; v1.1 = gated-GELU FFN,
+//!   untied embeddings); the same blocks with one relative-position bias table shared by all
+//!   layers, read from transformers' `T5EncoderModel` key names.
 //!
 //! - [`config`]: hyper-parameters ([`Umt5Config::xxl`], [`Umt5Config::tiny`]).
 //! - [`encoder`]: the blocks, key names spelled as in Wan's checkpoint.
@@ -14,6 +20,8 @@
 //!   ([`load_cached_context`]), as `finetune` / `predict` need it.
 //! - [`cache`] (through [`crate::torch_pt`]): the reference's cache files (`torch.save` zip)
 //!   and a safetensors twin.
+//! - [`t5`]: GE-Act's text conditions ([`GeActTextEncoder`]: T5 tokenizer call, unmasked
+//!   encoder pass) and their safetensors cache.
 
 pub mod cache;
 mod charrefs;
@@ -23,6 +31,7 @@ pub mod encoder;
 pub mod fixture;
 pub mod pipeline;
 mod streamed;
+pub mod t5;
 pub mod tokenizer;
 pub mod weights;
 
@@ -33,19 +42,26 @@ pub use cache::{
     safetensors_name, write_cache_pt, write_cache_safetensors, TextEmbedding, FASTWAM_ENC_ID,
 };
 pub use clean::clean_whitespace;
-pub use config::Umt5Config;
+pub use config::{EncoderFamily, T5Config, Umt5Config};
 pub use encoder::{relative_position_bucket, zero_padded_rows, Umt5Encoder};
 pub use pipeline::{load_cached_context, FastWamTextEncoder};
-pub use tokenizer::{
-    fastwam_prompt, TokenizedBatch, Umt5Tokenizer, CONTEXT_LEN, FASTWAM_PROMPT_TEMPLATE,
+pub use t5::{
+    read_geact_cache, write_geact_cache, GeActTextEncoder, GeActTextStates, GEACT_CACHE_FORMAT,
+    GEACT_ENC_ID, GEACT_MAX_LEN,
 };
-pub use weights::{expected_tensors, hf_to_wan, wan_to_hf, KeyLayout, Umt5Weights, WeightFormat};
+pub use tokenizer::{
+    fastwam_prompt, Cleaning, TokenizedBatch, Umt5Tokenizer, CONTEXT_LEN, FASTWAM_PROMPT_TEMPLATE,
+};
+pub use weights::{
+    expected_hf_tensors, expected_tensors, hf_to_wan, wan_to_hf, KeyLayout, Umt5Weights,
+    WeightFormat,
+};
 
 /// Errors of the text encoder, its tokenizer and its cache files.
 #[derive(Debug, thiserror::Error)]
 pub enum TextError {
     /// A config file or value is wrong.
-    #[error("umT5 config {origin}: {msg}")]
+    #[error("text-encoder config {origin}: {msg}")]
     Config {
         /// File or source of the config.
         origin: String,
@@ -72,7 +88,7 @@ pub enum TextError {
     },
     /// Tensors missing, unexpected or mis-shaped against the config.
     #[error(
-        "text-encoder weights {files} ({layout} key names) do not match the umT5 config:\n  missing: {}\n  unexpected: {}\n  mis-shaped: {}",
+        "text-encoder weights {files} ({layout} key names) do not match the encoder config:\n  missing: {}\n  unexpected: {}\n  mis-shaped: {}",
         list(missing), list(unexpected), list(misshaped)
     )]
     KeyMismatch {

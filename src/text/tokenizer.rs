@@ -4,6 +4,11 @@
 //! Per prompt: clean ([`clean_whitespace`]), encode with `</s>` appended, truncate to
 //! `max_len` keeping `</s>` (127 tokens + `</s>` for 128), pad on the right with `<pad>` = 0.
 //! The mask is 1 over the tokens and `</s>`.
+//!
+//! The same wrapper serves GE-Act's T5 v1.1 tokenizer ([`Cleaning::None`],
+//! [`Umt5Tokenizer::open_t5`]): transformers' `tokenizer(prompts, padding="max_length",
+//! max_length=128, truncation=True, add_special_tokens=True)`, no text cleaning, the empty
+//! prompt allowed (GE-Act embeds `""` as its unconditional caption).
 
 use std::path::{Path, PathBuf};
 
@@ -35,6 +40,32 @@ pub fn fastwam_prompt(task: &str) -> Result<String, TextError> {
     }
     Ok(FASTWAM_PROMPT_TEMPLATE.replace("{task}", task))
 }
+
+/// What is done to a prompt before tokenization.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Cleaning {
+    /// FastWAM's `clean='whitespace'` ([`clean_whitespace`]); an empty result is an error.
+    Whitespace,
+    /// Nothing (GE-Act's `T5Tokenizer` call); the empty prompt gives `</s>` alone.
+    None,
+}
+
+/// Where a T5 tokenizer folder keeps `tokenizer.json` relative to the path given: itself, its
+/// `tokenizer/` (an LTX-Video snapshot's root), or `../tokenizer/` (LTX-Video's
+/// `text_encoder/` given).
+pub const T5_TOKENIZER_PLACES: [&str; 3] = [
+    "tokenizer.json",
+    "tokenizer/tokenizer.json",
+    "../tokenizer/tokenizer.json",
+];
+
+/// How to make the `tokenizer.json` that LTX-Video's `tokenizer/` folder lacks (it ships
+/// `spiece.model` + `tokenizer_config.json` only, for the slow `T5Tokenizer`).
+pub const T5_TOKENIZER_JSON_HINT: &str = "LTX-Video's tokenizer/ ships only spiece.model; make \
+     tokenizer.json beside it once with Python: `python -c \"from transformers import \
+     T5TokenizerFast as T; T.from_pretrained('DIR').save_pretrained('DIR')\"` (DIR = the \
+     folder holding spiece.model; needs transformers, sentencepiece and protobuf), or pass \
+     --tokenizer FILE";
 
 /// Token ids and masks of a batch of prompts, padded/truncated to `max_len`.
 #[derive(Debug, Clone, PartialEq)]
@@ -86,6 +117,7 @@ pub struct Umt5Tokenizer {
     padded: Tokenizer,
     raw: Tokenizer,
     max_len: usize,
+    cleaning: Cleaning,
     origin: PathBuf,
 }
 
@@ -109,24 +141,24 @@ pub const TOKENIZER_PLACES: [&str; 3] = [
 
 impl Umt5Tokenizer {
     /// Open `tokenizer.json` at `path` (the file, or a folder holding it in one of the usual
-    /// places) with FastWAM's `max_len` (128).
+    /// places) with FastWAM's `max_len` (128) and whitespace cleaning.
     pub fn open(path: &Path, max_len: usize) -> Result<Self, TextError> {
-        let file = if path.is_file() {
-            path.to_path_buf()
-        } else {
-            TOKENIZER_PLACES
-                .iter()
-                .map(|p| path.join(p))
-                .find(|p| p.is_file())
-                .ok_or_else(|| TextError::NotFound {
-                    what: "tokenizer.json".into(),
-                    path: path.to_path_buf(),
-                    hint: format!(
-                        "expected one of {} under it, or pass --tokenizer FILE",
-                        TOKENIZER_PLACES.join(", ")
-                    ),
-                })?
-        };
+        let file = find_tokenizer_json(path, &TOKENIZER_PLACES)?;
+        Self::from_file(&file, max_len, Cleaning::Whitespace)
+    }
+
+    /// Open GE-Act's T5 v1.1 tokenizer: `tokenizer.json` at `path` (the file, or a folder with
+    /// it in one of [`T5_TOKENIZER_PLACES`]), no cleaning, `max_len` 128 in GE-Act. A folder
+    /// with only `spiece.model` (LTX-Video's `tokenizer/`) is an error saying how to make
+    /// `tokenizer.json` ([`T5_TOKENIZER_JSON_HINT`]).
+    pub fn open_t5(path: &Path, max_len: usize) -> Result<Self, TextError> {
+        let file = find_tokenizer_json(path, &T5_TOKENIZER_PLACES)?;
+        Self::from_file(&file, max_len, Cleaning::None)
+    }
+
+    /// Open the `tokenizer.json` file `file` with `max_len` and `cleaning`.
+    pub fn from_file(file: &Path, max_len: usize, cleaning: Cleaning) -> Result<Self, TextError> {
+        let file = file.to_path_buf();
         let bad = |msg: String| TextError::Tokenizer {
             origin: file.display().to_string(),
             msg,
@@ -168,8 +200,14 @@ impl Umt5Tokenizer {
             padded,
             raw,
             max_len,
+            cleaning,
             origin: file,
         })
+    }
+
+    /// What is done to a prompt before tokenization.
+    pub fn cleaning(&self) -> Cleaning {
+        self.cleaning
     }
 
     /// Size of the vocabulary, added tokens included: the largest id + 1 it can produce.
@@ -204,7 +242,8 @@ impl Umt5Tokenizer {
         Ok(())
     }
 
-    /// Clean and tokenize prompts the way FastWAM does.
+    /// Clean (per [`Umt5Tokenizer::cleaning`]) and tokenize prompts the way FastWAM (or GE-Act)
+    /// does.
     pub fn encode(&self, prompts: &[String]) -> Result<TokenizedBatch, TextError> {
         let mut out = TokenizedBatch {
             ids: Vec::with_capacity(prompts.len() * self.max_len),
@@ -218,8 +257,11 @@ impl Umt5Tokenizer {
                 origin: format!("prompt {prompt:?}"),
                 msg,
             };
-            let text = clean_whitespace(prompt);
-            if text.is_empty() {
+            let text = match self.cleaning {
+                Cleaning::Whitespace => clean_whitespace(prompt),
+                Cleaning::None => prompt.clone(),
+            };
+            if text.is_empty() && self.cleaning == Cleaning::Whitespace {
                 return Err(bad(
                     "empty after cleaning; give a non-empty instruction".into()
                 ));
@@ -252,4 +294,38 @@ impl Umt5Tokenizer {
         }
         Ok(out)
     }
+}
+
+/// `path` itself when it is a file, else the first of `places` under it. Without one, the error
+/// says where it looked and, when a `spiece.model` sits there, how to make `tokenizer.json`.
+fn find_tokenizer_json(path: &Path, places: &[&str]) -> Result<PathBuf, TextError> {
+    if path.is_file() {
+        return Ok(path.to_path_buf());
+    }
+    if let Some(found) = places.iter().map(|p| path.join(p)).find(|p| p.is_file()) {
+        return Ok(found);
+    }
+    let spiece = places
+        .iter()
+        .filter_map(|p| path.join(p).parent().map(|d| d.join("spiece.model")))
+        .find(|p| p.is_file());
+    let hint = match spiece {
+        Some(sp) => format!(
+            "found {} but no tokenizer.json: {}",
+            sp.display(),
+            T5_TOKENIZER_JSON_HINT.replace(
+                "DIR",
+                &sp.parent().unwrap_or(Path::new(".")).display().to_string()
+            )
+        ),
+        None => format!(
+            "expected one of {} under it, or pass --tokenizer FILE",
+            places.join(", ")
+        ),
+    };
+    Err(TextError::NotFound {
+        what: "tokenizer.json".into(),
+        path: path.to_path_buf(),
+        hint,
+    })
 }

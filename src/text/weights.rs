@@ -1,8 +1,13 @@
-//! Finding, checking and opening umT5 encoder weights: Wan/FastWAM key names
-//! (`models_t5_umt5-xxl-enc-bf16.{pth,safetensors}`) or transformers' `UMT5EncoderModel` names.
+//! Finding, checking and opening umT5 / T5 v1.1 encoder weights: Wan/FastWAM key names
+//! (`models_t5_umt5-xxl-enc-bf16.{pth,safetensors}`) or transformers' `UMT5EncoderModel` /
+//! `T5EncoderModel` names (one `model.safetensors`, or shards listed by
+//! `model.safetensors.index.json` as in LTX-Video's `text_encoder/`).
 //!
 //! Loading is strict, as Wan's `load_state_dict(strict=True)`: every missing, unexpected and
-//! mis-shaped tensor is named in one error before any weight is read.
+//! mis-shaped tensor is named in one error before any weight is read. The one exception: in a
+//! full transformers T5 checkpoint (`T5ForConditionalGeneration`), the `decoder.*` and
+//! `lm_head.weight` tensors are ignored (listed by [`Umt5Weights::ignored`]), since only the
+//! encoder is built.
 
 use std::collections::{BTreeMap, HashMap};
 use std::path::{Path, PathBuf};
@@ -63,6 +68,60 @@ pub fn expected_tensors(cfg: &Umt5Config) -> Vec<(String, Vec<usize>)> {
     }
     out.push(("norm.weight".to_string(), vec![cfg.dim]));
     out
+}
+
+/// transformers names (`T5EncoderModel` / `UMT5EncoderModel`) of every tensor the encoder
+/// needs, with their shapes, as `model.state_dict()` lists them (`shared.weight` first, then
+/// `encoder.embed_tokens.weight`, tied to it, then the blocks and the final norm).
+pub fn expected_hf_tensors(cfg: &Umt5Config) -> Vec<(String, Vec<usize>)> {
+    let mut out = vec![
+        ("shared.weight".to_string(), vec![cfg.vocab, cfg.dim]),
+        (
+            "encoder.embed_tokens.weight".to_string(),
+            vec![cfg.vocab, cfg.dim],
+        ),
+    ];
+    for i in 0..cfg.num_layers {
+        let p = format!("encoder.block.{i}.layer");
+        for n in ["q", "k", "v"] {
+            out.push((
+                format!("{p}.0.SelfAttention.{n}.weight"),
+                vec![cfg.dim_attn, cfg.dim],
+            ));
+        }
+        out.push((
+            format!("{p}.0.SelfAttention.o.weight"),
+            vec![cfg.dim, cfg.dim_attn],
+        ));
+        if i == 0 || !cfg.shared_pos {
+            out.push((
+                format!("{p}.0.SelfAttention.relative_attention_bias.weight"),
+                vec![cfg.num_buckets, cfg.num_heads],
+            ));
+        }
+        out.push((format!("{p}.0.layer_norm.weight"), vec![cfg.dim]));
+        out.push((
+            format!("{p}.1.DenseReluDense.wi_0.weight"),
+            vec![cfg.dim_ffn, cfg.dim],
+        ));
+        out.push((
+            format!("{p}.1.DenseReluDense.wi_1.weight"),
+            vec![cfg.dim_ffn, cfg.dim],
+        ));
+        out.push((
+            format!("{p}.1.DenseReluDense.wo.weight"),
+            vec![cfg.dim, cfg.dim_ffn],
+        ));
+        out.push((format!("{p}.1.layer_norm.weight"), vec![cfg.dim]));
+    }
+    out.push(("encoder.final_layer_norm.weight".to_string(), vec![cfg.dim]));
+    out
+}
+
+/// Whether a transformers key belongs to the parts of a full T5 checkpoint the encoder does not
+/// build (`decoder.*`, `lm_head.weight`).
+fn is_decoder_key(name: &str) -> bool {
+    name.starts_with("decoder.") || name == "lm_head.weight"
 }
 
 /// transformers name of a Wan key (ARCHITECTURE §2's table); `None` for a name outside it.
@@ -137,6 +196,8 @@ pub struct Umt5Weights {
     layout: KeyLayout,
     /// Wan name → name in the file.
     names: HashMap<String, String>,
+    /// Decoder / LM-head tensors of a full T5 checkpoint, skipped.
+    ignored: Vec<String>,
     cfg: Umt5Config,
 }
 
@@ -149,10 +210,12 @@ pub const WAN_FILE_NAMES: [&str; 2] = [
 impl Umt5Weights {
     /// Open the weights at `path`: a weights file, or a folder holding Wan's
     /// `models_t5_umt5-xxl-enc-bf16.{safetensors,pth}`, or a transformers folder
-    /// (`model.safetensors` or shards, optional `config.json`).
+    /// (`model.safetensors`, or the shards `model.safetensors.index.json` lists, optional
+    /// `config.json`), e.g. LTX-Video's `text_encoder/`.
     ///
     /// The config is inferred from the tensor shapes; when the folder's `config.json` is a umT5
-    /// config (transformers' or Wan's form), it must agree with them.
+    /// or T5 config (transformers' `model_type` "umt5" / "t5", or Wan's form), it must agree
+    /// with them.
     pub fn open(path: &Path) -> Result<Self, TextError> {
         let (files, declared) = if path.is_file() {
             (vec![path.to_path_buf()], None)
@@ -193,7 +256,12 @@ impl Umt5Weights {
         // File name → Wan name, keeping names that are not encoder tensors as "unexpected".
         let mut wan_shapes: BTreeMap<String, (String, Vec<usize>)> = BTreeMap::new();
         let mut unexpected = Vec::new();
+        let mut ignored = Vec::new();
         for (file_name, shape) in &shapes {
+            if layout == KeyLayout::Transformers && is_decoder_key(file_name) {
+                ignored.push(file_name.clone());
+                continue;
+            }
             let wan = match layout {
                 KeyLayout::Wan => Some(file_name.clone()),
                 KeyLayout::Transformers => hf_to_wan(file_name),
@@ -219,11 +287,15 @@ impl Umt5Weights {
         // transformers' T5 keeps one bias, in block 0, shared by every block (Wan's
         // shared_pos); umT5 has one per block.
         let bias0 = "blocks.0.pos_embedding.embedding.weight";
-        if layout == KeyLayout::Transformers
-            && wan_shapes.contains_key(bias0)
-            && wan_shapes.contains_key("blocks.1.norm1.weight")
-            && !wan_shapes.contains_key("blocks.1.pos_embedding.embedding.weight")
-        {
+        // A declared config decides; without one, block 0 alone holding a table says T5.
+        let shared = match declared {
+            Some(c) => c.shared_pos,
+            None => {
+                wan_shapes.contains_key("blocks.1.norm1.weight")
+                    && !wan_shapes.contains_key("blocks.1.pos_embedding.embedding.weight")
+            }
+        };
+        if layout == KeyLayout::Transformers && wan_shapes.contains_key(bias0) && shared {
             if let Some(v) = wan_shapes.remove(bias0) {
                 wan_shapes.insert("pos_embedding.embedding.weight".into(), v);
             }
@@ -275,8 +347,15 @@ impl Umt5Weights {
             format,
             layout,
             names,
+            ignored,
             cfg,
         })
+    }
+
+    /// Tensors of the files that were skipped on purpose: the `decoder.*` and `lm_head.weight`
+    /// of a full transformers T5 checkpoint (empty for an encoder-only one).
+    pub fn ignored(&self) -> &[String] {
+        &self.ignored
     }
 
     /// The (inferred or declared) config the weights were checked against.
@@ -428,14 +507,58 @@ fn infer_config(shapes: &BTreeMap<String, (String, Vec<usize>)>) -> Result<Umt5C
     Ok(cfg)
 }
 
-/// The weights inside a folder: Wan's file names first, then `model.safetensors`, shards, or
-/// the only `.safetensors`/`.pth` there.
+/// The shards `dir/model.safetensors.index.json` lists (its `weight_map` values, sorted,
+/// deduplicated), each checked to exist; `None` without an index.
+fn indexed_shards(dir: &Path) -> Result<Option<Vec<PathBuf>>, TextError> {
+    let index = dir.join("model.safetensors.index.json");
+    if !index.is_file() {
+        return Ok(None);
+    }
+    let bad = |msg: String| TextError::Weights {
+        path: index.clone(),
+        msg,
+    };
+    let text = std::fs::read_to_string(&index).map_err(|e| bad(format!("cannot read: {e}")))?;
+    let v: serde_json::Value =
+        serde_json::from_str(&text).map_err(|e| bad(format!("not JSON: {e}")))?;
+    let map = v
+        .get("weight_map")
+        .and_then(|m| m.as_object())
+        .ok_or_else(|| bad("no \"weight_map\" object (not a safetensors index)".into()))?;
+    let mut shards: Vec<&str> = map.values().filter_map(|s| s.as_str()).collect();
+    shards.sort_unstable();
+    shards.dedup();
+    if shards.is_empty() {
+        return Err(bad("\"weight_map\" lists no shard".into()));
+    }
+    let missing: Vec<&str> = shards
+        .iter()
+        .copied()
+        .filter(|s| !dir.join(s).is_file())
+        .collect();
+    if !missing.is_empty() {
+        return Err(bad(format!(
+            "shard(s) {} listed in weight_map are not in {} (download every shard, e.g. \
+             `huggingface-cli download REPO --include 'text_encoder/*'`)",
+            missing.join(", "),
+            dir.display()
+        )));
+    }
+    Ok(Some(shards.iter().map(|s| dir.join(s)).collect()))
+}
+
+/// The weights inside a folder: Wan's file names first, then `model.safetensors`, the shards of
+/// `model.safetensors.index.json`, `model-*.safetensors` shards, or the only
+/// `.safetensors`/`.pth` there.
 fn find_weight_files(dir: &Path) -> Result<Vec<PathBuf>, TextError> {
     for name in WAN_FILE_NAMES.iter().chain(["model.safetensors"].iter()) {
         let p = dir.join(name);
         if p.is_file() {
             return Ok(vec![p]);
         }
+    }
+    if let Some(shards) = indexed_shards(dir)? {
+        return Ok(shards);
     }
     let mut candidates: Vec<PathBuf> = std::fs::read_dir(dir)
         .map_err(|e| TextError::Weights {
@@ -466,10 +589,11 @@ fn find_weight_files(dir: &Path) -> Result<Vec<PathBuf>, TextError> {
     match candidates.len() {
         1 => Ok(candidates),
         0 => Err(TextError::NotFound {
-            what: "umT5 encoder weights".into(),
+            what: "text-encoder weights".into(),
             path: dir.to_path_buf(),
             hint: format!(
-                "expected {} or model.safetensors in it",
+                "expected {} (umT5), or model.safetensors / model.safetensors.index.json and \
+                 its shards (transformers, e.g. LTX-Video's text_encoder/) in it",
                 WAN_FILE_NAMES.join(" / ")
             ),
         }),
@@ -487,8 +611,9 @@ fn find_weight_files(dir: &Path) -> Result<Vec<PathBuf>, TextError> {
     }
 }
 
-/// `dir/config.json` when it is a umT5 config (transformers' `model_type: umt5`, or Wan's
-/// argument names); `None` when absent or when it describes another model (e.g. a Wan DiT).
+/// `dir/config.json` when it is a umT5 or T5 config (transformers' `model_type` "umt5" / "t5",
+/// or Wan's argument names); `None` when absent or when it describes another model (e.g. a Wan
+/// DiT).
 fn read_declared_config(dir: &Path) -> Result<Option<Umt5Config>, TextError> {
     let p = dir.join("config.json");
     let Ok(text) = std::fs::read_to_string(&p) else {
@@ -497,10 +622,14 @@ fn read_declared_config(dir: &Path) -> Result<Option<Umt5Config>, TextError> {
     let Ok(v) = serde_json::from_str::<serde_json::Value>(&text) else {
         return Ok(None);
     };
-    let is_umt5 = v.get("model_type").and_then(|m| m.as_str()) == Some("umt5")
+    let is_t5_family = v
+        .get("model_type")
+        .and_then(|m| m.as_str())
+        .and_then(super::EncoderFamily::from_model_type)
+        .is_some()
         || v.get("wan_text_encoder").is_some()
         || v.get("hf_umt5").is_some();
-    if !is_umt5 {
+    if !is_t5_family {
         return Ok(None);
     }
     Umt5Config::from_json_str(&text, &p.display().to_string()).map(Some)
