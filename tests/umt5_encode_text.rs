@@ -8,7 +8,7 @@ use std::path::{Path, PathBuf};
 use candle_core::{DType, Device, IndexOp};
 use common::{max_abs, prompt_cases};
 use robust_wam::commands::encode_text::{
-    run, CacheFormat, EncodeTextArgs, ProgressStyle, TextDtype,
+    run, CacheFormat, EncodeTextArgs, EncoderChoice, ProgressStyle, TextDtype,
 };
 use robust_wam::text::{read_cache_pt, read_cache_safetensors, FASTWAM_PROMPT_TEMPLATE};
 
@@ -51,7 +51,8 @@ fn args(datasets: Vec<PathBuf>, out: &Path, weights: &str, dtype: TextDtype) -> 
         device: "cpu".into(),
         batch_size: 3, // two batches for four prompts
         context_len: 128,
-        enc_id: "wan22ti2v5b".into(),
+        enc_id: Some("wan22ti2v5b".into()),
+        encoder: EncoderChoice::Auto,
         format: CacheFormat::Both,
         overwrite: false,
         progress: ProgressStyle::None,

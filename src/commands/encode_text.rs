@@ -1,11 +1,19 @@
 //! `robust-wam encode-text`: embed task strings with FastWAM's umT5 text encoder and write the
 //! reference's text-embedding cache (`scripts/precompute_text_embeds.py`'s files, readable by
-//! FastWAM's `RobotVideoDataset`) plus a safetensors twin.
+//! FastWAM's `RobotVideoDataset`) plus a safetensors twin — or, given a T5 v1.1 encoder (GE-Act /
+//! LTX-Video's `text_encoder/`), GE-Act's text states in this crate's safetensors cache.
 //!
-//! Per prompt: FastWAM's template, the tokenizer wrapper (cleaning, `</s>`, truncation/padding to
-//! 128), the encoder, and `{sha256(prompt)}.t5_len128.wan22ti2v5b.pt` holding the raw bf16
-//! output and the mask. Prompts are deduplicated in order, files already present are skipped
-//! (resume) unless `--overwrite`, every file is written atomically.
+//! umT5, per prompt: FastWAM's template, the tokenizer wrapper (cleaning, `</s>`,
+//! truncation/padding to 128), the encoder, and `{sha256(prompt)}.t5_len128.wan22ti2v5b.pt`
+//! holding the raw bf16 output and the mask.
+//!
+//! T5 (GE-Act), per caption: the task string as is (no template, no cleaning), the T5 tokenizer
+//! (`</s>`, truncation/padding to 128), the encoder called without a mask as GE-Act calls it,
+//! and `{sha256(caption)}.t5_len128.ltxvideo.safetensors` (format `geact-t5-text-embedding`,
+//! see [`crate::text::t5`]): GE-Act computes these on the fly and has no cache of its own.
+//!
+//! Prompts are deduplicated in order, files already present are skipped (resume) unless
+//! `--overwrite`, every file is written atomically.
 
 use std::path::{Path, PathBuf};
 use std::time::Instant;
@@ -14,11 +22,12 @@ use anyhow::{bail, Context, Result};
 use candle_core::{DType, Device, IndexOp};
 
 use crate::hub::resolve_model_files;
-use crate::text::tokenizer::TOKENIZER_PLACES;
+use crate::text::tokenizer::{T5_TOKENIZER_JSON_HINT, TOKENIZER_PLACES};
 use crate::text::weights::WAN_FILE_NAMES;
 use crate::text::{
-    cache_paths, fastwam_prompt, write_cache_pt, write_cache_safetensors, FastWamTextEncoder,
-    TextEmbedding, CONTEXT_LEN, FASTWAM_ENC_ID,
+    cache_paths, fastwam_prompt, write_cache_pt, write_cache_safetensors, write_geact_cache,
+    EncoderFamily, FastWamTextEncoder, GeActTextEncoder, TextEmbedding, Umt5Weights, CONTEXT_LEN,
+    FASTWAM_ENC_ID, GEACT_ENC_ID,
 };
 use crate::util::{parse_device, Progress, ProgressMode};
 
@@ -34,6 +43,19 @@ pub enum TextDtype {
     F32,
 }
 
+/// Which text encoder `--text-encoder` holds.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum)]
+pub enum EncoderChoice {
+    /// From the weights: `config.json`'s `model_type` ("umt5" / "t5"), else the tensors (one
+    /// shared bias table = T5); a hub repo id is T5 when its `config.json` or
+    /// `text_encoder/config.json` says `model_type: "t5"`.
+    Auto,
+    /// FastWAM's umT5-XXL (template, cleaning, the reference's `.pt` cache).
+    Umt5,
+    /// GE-Act's T5 v1.1-XXL (raw task strings, unmasked encoder call, safetensors cache).
+    T5,
+}
+
 /// Which cache files to write per prompt.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum)]
 pub enum CacheFormat {
@@ -43,6 +65,66 @@ pub enum CacheFormat {
     Pt,
     /// Only the safetensors twin.
     Safetensors,
+}
+
+/// The encoder family of local weights (read and checked as [`Umt5Weights::open`] does; no
+/// tensor data is read).
+fn family_of_local(path: &Path) -> Result<EncoderFamily> {
+    Ok(Umt5Weights::open(path)
+        .with_context(|| format!("--text-encoder {}", path.display()))?
+        .config()
+        .family())
+}
+
+/// `--encoder auto`: the family of `spec` (a local path: its weights; a repo id: its
+/// `config.json` or `text_encoder/config.json`, umT5 unless one says `model_type: "t5"`).
+fn detect_family(spec: &str) -> Result<EncoderFamily> {
+    let p = PathBuf::from(spec);
+    if p.exists() {
+        return family_of_local(&p);
+    }
+    if !crate::hub::looks_like_repo_id(spec) {
+        return Ok(EncoderFamily::Umt5); // resolve_encoder says what is wrong
+    }
+    for name in ["config.json", "text_encoder/config.json"] {
+        if let Some(cfg) = first_hub_file(spec, &[name])? {
+            let text = std::fs::read_to_string(&cfg)
+                .with_context(|| format!("reading {}", cfg.display()))?;
+            let v: serde_json::Value = serde_json::from_str(&text).unwrap_or_default();
+            if v.get("model_type").and_then(|m| m.as_str()) == Some("t5") {
+                return Ok(EncoderFamily::T5);
+            }
+        }
+    }
+    Ok(EncoderFamily::Umt5)
+}
+
+/// The family `--encoder` names, or the detected one; a forced family that the local weights
+/// contradict is an error naming both.
+fn encoder_family(args: &EncodeTextArgs) -> Result<EncoderFamily> {
+    let forced = match args.encoder {
+        EncoderChoice::Auto => return detect_family(&args.text_encoder),
+        EncoderChoice::Umt5 => EncoderFamily::Umt5,
+        EncoderChoice::T5 => EncoderFamily::T5,
+    };
+    let p = PathBuf::from(&args.text_encoder);
+    if p.exists() {
+        let found = family_of_local(&p)?;
+        if found != forced {
+            bail!(
+                "--encoder {} but --text-encoder {} holds {} weights ({}); drop --encoder or \
+                 pass the other checkpoint",
+                forced.model_type(),
+                p.display(),
+                found.model_type(),
+                match found {
+                    EncoderFamily::T5 => "one relative-attention bias table shared by all blocks",
+                    EncoderFamily::Umt5 => "a relative-attention bias table per block",
+                }
+            );
+        }
+    }
+    Ok(forced)
 }
 
 /// Arguments of `robust-wam encode-text`.
@@ -57,14 +139,21 @@ pub struct EncodeTextArgs {
     /// reference's `override_instruction`); repeatable.
     #[arg(long)]
     pub prompt: Vec<String>,
-    /// The umT5 encoder: a Wan/FastWAM model folder (models_t5_umt5-xxl-enc-bf16.safetensors or
-    /// .pth), a transformers UMT5EncoderModel folder, the weights file itself, or a Hugging Face
-    /// repo id `org/name[@revision]` with either layout (HF_HUB_OFFLINE / HF_TOKEN / HF_HOME
-    /// apply, as for the teacher).
+    /// The text encoder. umT5: a Wan/FastWAM model folder (models_t5_umt5-xxl-enc-bf16.safetensors
+    /// or .pth), a transformers UMT5EncoderModel folder, the weights file itself. T5 v1.1
+    /// (GE-Act): LTX-Video's text_encoder/ folder (config.json + model.safetensors.index.json +
+    /// shards) or any transformers T5EncoderModel folder/file. Or a Hugging Face repo id
+    /// `org/name[@revision]` with any of these layouts (LTX-Video's under text_encoder/;
+    /// HF_HUB_OFFLINE / HF_TOKEN / HF_HOME apply, as for the teacher).
     #[arg(long)]
     pub text_encoder: String,
+    /// Which encoder --text-encoder is (auto: from its config.json / tensors).
+    #[arg(long, value_enum, default_value_t = EncoderChoice::Auto)]
+    pub encoder: EncoderChoice,
     /// tokenizer.json, or a folder holding it (default: looked for under --text-encoder as
-    /// tokenizer.json, google/umt5-xxl/tokenizer.json or tokenizer/tokenizer.json).
+    /// tokenizer.json, google/umt5-xxl/tokenizer.json or tokenizer/tokenizer.json; for T5 also
+    /// ../tokenizer/tokenizer.json). LTX-Video's tokenizer/ has only spiece.model: make its
+    /// tokenizer.json with transformers' T5TokenizerFast (the error says how).
     #[arg(long)]
     pub tokenizer: Option<PathBuf>,
     /// Cache directory (created); files already there are skipped unless --overwrite.
@@ -82,10 +171,12 @@ pub struct EncodeTextArgs {
     /// Tokens per prompt (FastWAM: 128); part of the file name.
     #[arg(long, default_value_t = CONTEXT_LEN)]
     pub context_len: usize,
-    /// Encoder id in the file name (FastWAM's dataset expects wan22ti2v5b).
-    #[arg(long, default_value = FASTWAM_ENC_ID)]
-    pub enc_id: String,
-    /// Files to write per prompt.
+    /// Encoder id in the file name (default: wan22ti2v5b for umT5, which FastWAM's dataset
+    /// expects; ltxvideo for T5).
+    #[arg(long)]
+    pub enc_id: Option<String>,
+    /// Files to write per prompt (T5: only the safetensors file exists; `both` writes it,
+    /// `pt` is an error).
     #[arg(long, value_enum, default_value_t = CacheFormat::Both)]
     pub format: CacheFormat,
     /// Re-encode prompts whose files exist.
@@ -168,10 +259,23 @@ pub fn resolve_encoder(spec: &str, need_tokenizer: bool) -> Result<(PathBuf, Opt
         Some(w) => w,
         None => {
             let index = "model.safetensors.index.json";
-            let w = first_hub_file(spec, &["model.safetensors", index])?.with_context(|| {
+            // transformers layout at the root, else under text_encoder/ (LTX-Video's T5).
+            let mut found = None;
+            for prefix in ["", "text_encoder/"] {
+                let names = [
+                    format!("{prefix}model.safetensors"),
+                    format!("{prefix}{index}"),
+                ];
+                let names: Vec<&str> = names.iter().map(String::as_str).collect();
+                if let Some(w) = first_hub_file(spec, &names)? {
+                    found = Some((prefix, w));
+                    break;
+                }
+            }
+            let (prefix, w) = found.with_context(|| {
                 format!(
                     "--text-encoder {spec:?}: the repo has none of {}, model.safetensors or \
-                     {index}{}",
+                     {index} (at its root or under text_encoder/){}",
                     WAN_FILE_NAMES.join(", "),
                     offline_note()
                 )
@@ -181,26 +285,29 @@ pub fn resolve_encoder(spec: &str, need_tokenizer: bool) -> Result<(PathBuf, Opt
                     .with_context(|| format!("reading {}", w.display()))?;
                 let v: serde_json::Value = serde_json::from_str(&text)
                     .with_context(|| format!("{}: not JSON", w.display()))?;
-                let mut shards: Vec<&str> = v
+                let mut shards: Vec<String> = v
                     .get("weight_map")
                     .and_then(|m| m.as_object())
                     .with_context(|| format!("{}: no \"weight_map\"", w.display()))?
                     .values()
                     .filter_map(|s| s.as_str())
+                    .map(|s| format!("{prefix}{s}"))
                     .collect();
                 shards.sort();
                 shards.dedup();
+                let shards: Vec<&str> = shards.iter().map(String::as_str).collect();
                 resolve_model_files(spec, &shards, &[])
                     .with_context(|| format!("--text-encoder {spec:?}"))?;
             }
-            first_hub_file(spec, &["config.json"])?;
+            first_hub_file(spec, &[&format!("{prefix}config.json")])?;
             w
         }
     };
     let tokenizer = if need_tokenizer {
         Some(first_hub_file(spec, &TOKENIZER_PLACES)?.with_context(|| {
             format!(
-                "--text-encoder {spec:?}: the repo has no tokenizer.json ({}){}; pass --tokenizer",
+                "--text-encoder {spec:?}: the repo has no tokenizer.json ({}){}; pass --tokenizer \
+                 ({T5_TOKENIZER_JSON_HINT})",
                 TOKENIZER_PLACES.join(", "),
                 offline_note()
             )
@@ -220,15 +327,31 @@ pub fn run(args: EncodeTextArgs) -> Result<EncodeTextSummary> {
     if args.batch_size == 0 {
         bail!("--batch-size must be at least 1");
     }
-    // 1. Prompts, deduplicated in order (templated, uncleaned: the cache key).
+    let family = encoder_family(&args)?;
+    let t5 = family == EncoderFamily::T5;
+    if t5 && args.format == CacheFormat::Pt {
+        bail!(
+            "--format pt: GE-Act has no .pt text cache (it encodes captions on the fly); the T5 \
+             cache is safetensors only: use --format safetensors (or both)"
+        );
+    }
+    let enc_id = args
+        .enc_id
+        .clone()
+        .unwrap_or_else(|| if t5 { GEACT_ENC_ID } else { FASTWAM_ENC_ID }.to_string());
+    // 1. Prompts, deduplicated in order (the cache key). umT5: FastWAM's template, uncleaned;
+    //    T5: GE-Act's caption, the task string as is.
     let mut prompts: Vec<String> = Vec::new();
     let mut rows = 0usize;
     for ds in &args.dataset {
         let tasks = dataset_tasks(ds)?;
         for (i, task) in tasks.iter().enumerate() {
             rows += 1;
-            let p = fastwam_prompt(task)
-                .with_context(|| format!("{}: task_index {i}", ds.display()))?;
+            let p = if t5 {
+                task.clone()
+            } else {
+                fastwam_prompt(task).with_context(|| format!("{}: task_index {i}", ds.display()))?
+            };
             if !prompts.contains(&p) {
                 prompts.push(p);
             }
@@ -236,7 +359,11 @@ pub fn run(args: EncodeTextArgs) -> Result<EncodeTextSummary> {
     }
     for task in &args.prompt {
         rows += 1;
-        let p = fastwam_prompt(task.trim()).context("--prompt")?;
+        let p = if t5 {
+            task.clone()
+        } else {
+            fastwam_prompt(task.trim()).context("--prompt")?
+        };
         if !prompts.contains(&p) {
             prompts.push(p);
         }
@@ -250,6 +377,7 @@ pub fn run(args: EncodeTextArgs) -> Result<EncodeTextSummary> {
 
     // 2. What is already done.
     let wanted = |pt: &Path, st: &Path| match args.format {
+        _ if t5 => st.is_file(),
         CacheFormat::Both => pt.is_file() && st.is_file(),
         CacheFormat::Pt => pt.is_file(),
         CacheFormat::Safetensors => st.is_file(),
@@ -257,7 +385,7 @@ pub fn run(args: EncodeTextArgs) -> Result<EncodeTextSummary> {
     let mut todo = Vec::new();
     let mut skipped = 0;
     for p in &prompts {
-        let (pt, st) = cache_paths(&args.out, p, args.context_len, &args.enc_id);
+        let (pt, st) = cache_paths(&args.out, p, args.context_len, &enc_id);
         if wanted(&pt, &st) && !args.overwrite {
             skipped += 1;
         } else {
@@ -289,26 +417,42 @@ pub fn run(args: EncodeTextArgs) -> Result<EncodeTextSummary> {
         TextDtype::F32 => DType::F32,
     };
     let t0 = Instant::now();
-    let text = FastWamTextEncoder::open(
-        &enc_path,
-        args.tokenizer.as_deref().or(hub_tokenizer.as_deref()),
-        args.context_len,
-        dtype,
-        &device,
-    )?;
-    let cfg = text.encoder().config();
+    let tok_arg = args.tokenizer.as_deref().or(hub_tokenizer.as_deref());
+    let text = if t5 {
+        Loaded::T5(GeActTextEncoder::open(
+            &enc_path,
+            tok_arg,
+            args.context_len,
+            dtype,
+            &device,
+        )?)
+    } else {
+        Loaded::Umt5(FastWamTextEncoder::open(
+            &enc_path,
+            tok_arg,
+            args.context_len,
+            dtype,
+            &device,
+        )?)
+    };
+    let (encoder, tokenizer) = match &text {
+        Loaded::Umt5(t) => (t.encoder(), t.tokenizer()),
+        Loaded::T5(t) => (t.encoder(), t.tokenizer()),
+    };
+    let cfg = encoder.config();
     eprintln!(
-        "Encoder {} ({} layers, d_model {}, {:.1} M params) in {:?} on {:?}, loaded in {:.1}s; \
+        "Encoder {}{} ({} layers, d_model {}, {:.1} M params) in {:?} on {:?}, loaded in {:.1}s; \
          tokenizer {} ({} tokens).",
         enc_path.display(),
+        if t5 { " [T5 v1.1, GE-Act]" } else { "" },
         cfg.num_layers,
         cfg.dim,
         cfg.num_params() as f64 / 1e6,
         dtype,
         device,
         t0.elapsed().as_secs_f64(),
-        text.tokenizer().path().display(),
-        text.tokenizer().vocab_size()
+        tokenizer.path().display(),
+        tokenizer.vocab_size()
     );
     std::fs::create_dir_all(&args.out)
         .with_context(|| format!("creating {}", args.out.display()))?;
@@ -323,7 +467,14 @@ pub fn run(args: EncodeTextArgs) -> Result<EncodeTextSummary> {
     );
     let start = Instant::now();
     for batch in todo.chunks(args.batch_size) {
-        let (hidden, tokens) = text.encode_prompts_raw(batch)?; // [b, L, d], raw (not zeroed)
+        // [b, L, d], raw (umT5: masked call, padded rows not zeroed; T5: GE-Act's unmasked call)
+        let (hidden, tokens) = match &text {
+            Loaded::Umt5(t) => t.encode_prompts_raw(batch)?,
+            Loaded::T5(t) => {
+                let out = t.encode(batch)?;
+                (out.states, out.tokens)
+            }
+        };
         for (i, prompt) in batch.iter().enumerate() {
             if tokens.truncated(i) {
                 let msg = format!(
@@ -345,12 +496,14 @@ pub fn run(args: EncodeTextArgs) -> Result<EncodeTextSummary> {
                     .map(|m| *m != 0)
                     .collect(),
             };
-            let (pt, st) = cache_paths(&args.out, prompt, args.context_len, &args.enc_id);
+            let (pt, st) = cache_paths(&args.out, prompt, args.context_len, &enc_id);
             let existed = wanted(&pt, &st);
-            if args.format != CacheFormat::Safetensors {
+            if t5 {
+                write_geact_cache(&st, &emb, prompt)?;
+            } else if args.format != CacheFormat::Safetensors {
                 write_cache_pt(&pt, &emb)?;
             }
-            if args.format != CacheFormat::Pt {
+            if !t5 && args.format != CacheFormat::Pt {
                 write_cache_safetensors(&st, &emb, prompt)?;
             }
             if existed {
@@ -364,6 +517,12 @@ pub fn run(args: EncodeTextArgs) -> Result<EncodeTextSummary> {
     progress.finish();
     report(&args, &summary, todo.len(), start.elapsed().as_secs_f64());
     Ok(summary)
+}
+
+/// The encoder a run loaded.
+enum Loaded {
+    Umt5(FastWamTextEncoder),
+    T5(GeActTextEncoder),
 }
 
 /// The closing lines, as the reference logs them.
