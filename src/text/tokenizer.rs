@@ -310,14 +310,18 @@ fn find_tokenizer_json(path: &Path, places: &[&str]) -> Result<PathBuf, TextErro
         .filter_map(|p| path.join(p).parent().map(|d| d.join("spiece.model")))
         .find(|p| p.is_file());
     let hint = match spiece {
-        Some(sp) => format!(
-            "found {} but no tokenizer.json: {}",
-            sp.display(),
-            T5_TOKENIZER_JSON_HINT.replace(
-                "DIR",
-                &sp.parent().unwrap_or(Path::new(".")).display().to_string()
+        Some(sp) => {
+            let sp = sp.canonicalize().unwrap_or(sp);
+            let dir = sp.parent().unwrap_or(Path::new(".")).display().to_string();
+            format!(
+                "found {} but no tokenizer.json (LTX-Video's tokenizer/ ships only \
+                 spiece.model); make it beside spiece.model once with Python: `python -c \
+                 \"from transformers import T5TokenizerFast as T; \
+                 T.from_pretrained('{dir}').save_pretrained('{dir}')\"` (needs transformers, \
+                 sentencepiece and protobuf), or pass --tokenizer FILE",
+                sp.display()
             )
-        ),
+        }
         None => format!(
             "expected one of {} under it, or pass --tokenizer FILE",
             places.join(", ")
