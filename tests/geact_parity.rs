@@ -49,3 +49,40 @@ fn robust_training_loss() {
 fn action_sampling() {
     run("action_sampling");
 }
+
+#[test]
+fn vae_encode() {
+    run("vae_encode");
+}
+
+/// The LIBERO and AgiBot configs give exactly the reference's key list and shapes (1429
+/// tensors, `real_config_param_shapes.json`, made on the meta device from the real YAMLs).
+#[test]
+fn real_key_lists_match_the_reference() {
+    use robust_wam::wam::geact::GeActDitConfig;
+    let text = std::fs::read_to_string(dir().join("real_config_param_shapes.json")).unwrap();
+    let v: serde_json::Value = serde_json::from_str(&text).unwrap();
+    for (name, cfg) in [
+        ("libero", GeActDitConfig::libero()),
+        ("agibot", GeActDitConfig::agibot()),
+    ] {
+        let want: std::collections::BTreeMap<String, Vec<usize>> =
+            serde_json::from_value(v[name]["keys"].clone()).unwrap();
+        let ours = cfg.param_shapes();
+        let missing: Vec<_> = want.keys().filter(|k| !ours.contains_key(*k)).collect();
+        let extra: Vec<_> = ours.keys().filter(|k| !want.contains_key(*k)).collect();
+        assert!(
+            missing.is_empty() && extra.is_empty(),
+            "{name}: missing {missing:?}, extra {extra:?}"
+        );
+        assert_eq!(ours, want, "{name}: shapes");
+        assert_eq!(
+            ours.len(),
+            v[name]["num_tensors"].as_u64().unwrap() as usize
+        );
+        assert_eq!(
+            cfg.num_params() as u64,
+            v[name]["num_params_total"].as_u64().unwrap()
+        );
+    }
+}

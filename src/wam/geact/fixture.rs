@@ -21,6 +21,7 @@ pub const CASES: &[&str] = &[
     "training_loss",
     "robust_training_loss",
     "action_sampling",
+    "vae_encode",
 ];
 
 /// True when `dir/checkpoint/config.json` is a GE-Act (LTX-Video transformer) config.
@@ -239,7 +240,6 @@ impl GeActFixture {
             num_train_timesteps: 1000,
             latent_grid: [self.dim("h")?, self.dim("w")?],
             num_views: self.dim("V")?,
-            gradient_checkpointing: false,
         })
     }
 
@@ -422,26 +422,37 @@ pub fn run_robust_training_loss(fx: &GeActFixture, tol: f64) -> Result<Vec<Compa
     Ok(out)
 }
 
-/// `action_sampling`: the sampler from the stored normalised memory latents (the VAE part of
-/// the case is `vae_encode`'s), every step's input and velocity, the video cache, the chunk.
+/// `u8 / 255 · 2 − 1` in float32.
+fn pixels(t: &Tensor) -> Result<Tensor> {
+    Ok(((t.to_dtype(DType::F32)? / 255.0)? * 2.0)?.affine(1.0, -1.0)?)
+}
+
+/// `action_sampling`: `CustomPipeline.infer` from uint8 memory frames — each frame through the
+/// LTX VAE as its own 1-frame clip (posterior mean, normalised) — through the sampler; every
+/// step's input and velocity and the chunk.
 pub fn run_action_sampling(fx: &GeActFixture, tol: f64) -> Result<Vec<Comparison>> {
     let model = fx.geact(DType::F32)?;
+    let vae = super::vae::LtxVaeEncoder::from_dir(&fx.dir.join("vae"), &fx.device, DType::F32)?;
     let v = fx.dim("V")?;
     let p = fx.dim("P")?;
-    // the packed video tokens hold the normalised memory latents then the noise
-    let tokens = fx.get("intermediate.video_hidden_states")?; // [(B V), F·h·w, C]
-    let (bv, _s, c) = tokens.dims3()?;
-    let (h, w) = (fx.dim("h")?, fx.dim("w")?);
-    let hw = h * w;
-    let mem = tokens
-        .narrow(1, 0, p * hw)?
-        .reshape((bv, p, h, w, c))?
-        .permute((0, 4, 1, 2, 3))?
+    let img = fx.get("input.images_uint8")?; // [(B V), 3, P, H, W]
+    let (bv, _, _, hh, ww) = img.dims5()?;
+    let frames = pixels(
+        &img.permute((0, 2, 1, 3, 4))?
+            .reshape((bv * p, 3, 1, hh, ww))?,
+    )?;
+    let post = vae.encode(&frames)?; // mean [(B V)·P, C, 1, h, w]
+    let (_, c, _, h, w) = post.mean.dims5()?;
+    let mem = vae
+        .normalize(&post.mean)?
+        .reshape((bv, p, c, h, w))?
+        .permute((0, 2, 1, 3, 4))?
         .contiguous()?;
+    let hw = h * w;
     let vn = fx.get("input.video_noise")?;
     let fut = vn.dim(2)? - p;
     let obs = GeActObservation {
-        mem_latents: mem,
+        mem_latents: mem.clone(),
         video_noise: vn.narrow(2, p, fut)?.contiguous()?,
         state: Some(fx.get("input.history_action_state")?.clone()),
         text: fx.get("input.prompt_embeds")?.clone(),
@@ -451,7 +462,14 @@ pub fn run_action_sampling(fx: &GeActFixture, tol: f64) -> Result<Vec<Comparison
     let steps = fx.get("intermediate.timesteps")?.dim(0)?;
     let (action, trace) = model.sample(&obs, fx.get("input.action_noise")?, steps, None)?;
     let mut out = vec![];
-    let mut pairs: Vec<(String, Tensor)> = vec![("output.action".into(), action)];
+    let fut_noise = vn.narrow(2, p, fut)?;
+    let packed = super::wam::pack_latents(&Tensor::cat(&[&mem, &fut_noise], 2)?)?;
+    let _ = hw;
+    let mut pairs: Vec<(String, Tensor)> = vec![
+        ("output.action".into(), action),
+        ("intermediate.vae_mode_raw".into(), post.mean.clone()),
+        ("intermediate.video_hidden_states".into(), packed),
+    ];
     for (i, (x, vel)) in trace.into_iter().enumerate() {
         pairs.push((format!("intermediate.step{i}.action_in"), x));
         pairs.push((format!("intermediate.step{i}.velocity"), vel));
@@ -475,6 +493,51 @@ pub fn run_action_sampling(fx: &GeActFixture, tol: f64) -> Result<Vec<Comparison
     Ok(out)
 }
 
+/// `vae_encode`: the tiny LTX VAE on a 9-frame clip and on single frames (posterior mean and
+/// log-variance, normalised mean, a sample with the given noise, the packed tokens, the latent
+/// statistics and every encoder stage).
+pub fn run_vae_encode(fx: &GeActFixture, tol: f64) -> Result<Vec<Comparison>> {
+    let enc = super::vae::LtxVaeEncoder::from_dir(&fx.dir.join("vae"), &fx.device, DType::F32)?;
+    let clip = pixels(fx.get("input.clip_uint8")?)?;
+    let frames = pixels(fx.get("input.images_uint8")?)?;
+    let (post, trace) = enc.encode_traced(&clip)?;
+    let norm = enc.normalize(&post.mean)?;
+    let sample = enc.sample(&post, fx.get("input.sample_noise")?)?;
+    let (lm, ls) = enc.latent_stats()?;
+    let mut pairs: Vec<(String, Tensor)> = vec![
+        ("output.clip_mean".into(), post.mean.clone()),
+        ("output.clip_logvar".into(), post.logvar.clone()),
+        ("output.clip_mean_normalised".into(), norm.clone()),
+        (
+            "output.clip_sample_normalised".into(),
+            enc.normalize(&sample)?,
+        ),
+        (
+            "output.clip_mean_normalised_packed".into(),
+            super::wam::pack_latents(&norm)?,
+        ),
+        (
+            "output.images_mean_normalised".into(),
+            enc.encode_frames_normalized_mean(&frames)?,
+        ),
+        ("const.latents_mean".into(), lm),
+        ("const.latents_std".into(), ls),
+        ("intermediate.encoder_out".into(), trace.encoder_out.clone()),
+        ("intermediate.clip.conv_in".into(), trace.conv_in.clone()),
+        (
+            "intermediate.clip.mid_block".into(),
+            trace.mid_block.clone(),
+        ),
+    ];
+    for (i, t) in trace.down_blocks.iter().enumerate() {
+        pairs.push((format!("intermediate.clip.down_block.{i}"), t.clone()));
+    }
+    let refs: Vec<(&str, &Tensor)> = pairs.iter().map(|(n, t)| (n.as_str(), t)).collect();
+    let mut out = vec![];
+    check_all(&mut out, fx, &refs, tol)?;
+    Ok(out)
+}
+
 /// Run one case by name.
 pub fn run_case(dir: &Path, case: &str, tol: f64, device: &Device) -> Result<Vec<Comparison>> {
     let fx = GeActFixture::load(dir, case, device)?;
@@ -483,6 +546,7 @@ pub fn run_case(dir: &Path, case: &str, tol: f64, device: &Device) -> Result<Vec
         "training_loss" => run_training_loss(&fx, tol),
         "robust_training_loss" => run_robust_training_loss(&fx, tol),
         "action_sampling" => run_action_sampling(&fx, tol),
+        "vae_encode" => run_vae_encode(&fx, tol),
         other => Err(WamError::Input(format!(
             "unknown GE-Act fixture case `{other}`; known: {CASES:?}"
         ))),

@@ -83,9 +83,6 @@ pub struct GeActConfig {
     pub latent_grid: [usize; 2],
     /// Camera views V of a sample.
     pub num_views: usize,
-    /// Recompute activations in the backward (`gradient_checkpointing`); same numbers.
-    #[serde(default)]
-    pub gradient_checkpointing: bool,
 }
 
 impl GeActConfig {
