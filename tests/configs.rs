@@ -99,6 +99,11 @@ fn every_config_loads_and_validates() {
             if let Err(e) = FastWamConfig::from_yaml_file(p) {
                 failures.push(format!("{name}: {e}"));
             }
+        } else if v.get("dit").is_some() {
+            models += 1;
+            if let Err(e) = robust_wam::wam::geact::GeActConfig::from_yaml_str(&text) {
+                failures.push(format!("{name}: {e}"));
+            }
         } else if v.get("robust").is_some() {
             finetunes += 1;
             match check_finetune(p) {
@@ -111,7 +116,7 @@ fn every_config_loads_and_validates() {
             }
         } else {
             failures.push(format!(
-                "{name}: neither a model config (video_dit_config) nor a finetune config (robust)"
+                "{name}: neither a model config (video_dit_config, dit) nor a finetune config (robust)"
             ));
         }
     }
@@ -143,4 +148,35 @@ fn real_scale_model_configs_match_the_reference() {
     assert_eq!(robotwin.video_dit_config.num_layers, 30);
     assert_eq!(two.video_dit_config.num_layers, 2);
     assert!(two.video_dit_config.use_gradient_checkpointing);
+}
+
+/// The GE-Act model configs: LIBERO's is the reference's architecture (the key list of
+/// `real_config_param_shapes.json`, checked in tests/geact_parity.rs) with its recipe; the
+/// tiny one is the fixture's DiT.
+#[test]
+fn geact_model_configs_match_the_reference() {
+    use robust_wam::wam::geact::{GeActConfig, GeActDitConfig};
+    let read = |n: &str| {
+        GeActConfig::from_yaml_str(
+            &std::fs::read_to_string(root().join("configs").join(n)).unwrap(),
+        )
+        .unwrap()
+    };
+    let libero = read("geact_libero.yaml");
+    let mut dit = libero.dit.clone();
+    dit.other.clear();
+    assert_eq!(dit, GeActDitConfig::libero());
+    assert_eq!(libero.frames(), 6);
+    let f = libero.facts();
+    assert_eq!(
+        (f.horizon, f.video_frame_stride, f.action_dim, f.proprio_dim),
+        (36, 4, 7, 8)
+    );
+    let tiny = read("geact_tiny.yaml");
+    let fx =
+        std::fs::read_to_string(root().join("tests/fixtures/geact/training_loss.json")).unwrap();
+    let fx: serde_json::Value = serde_json::from_str(&fx).unwrap();
+    let want = GeActDitConfig::from_json_str(&fx["dit_config"].to_string(), "fixture").unwrap();
+    assert_eq!(tiny.dit.num_params(), want.num_params());
+    assert_eq!(tiny.dit.param_shapes(), want.param_shapes());
 }
