@@ -86,3 +86,33 @@ fn real_key_lists_match_the_reference() {
         );
     }
 }
+
+/// The CLI detects the GE-Act layout and passes every case.
+#[test]
+fn parity_cli_detects_geact_and_passes() {
+    let out = std::process::Command::new(env!("CARGO_BIN_EXE_robust-wam"))
+        .args(["parity", "--fixture-dir"])
+        .arg(dir())
+        .output()
+        .unwrap();
+    let text = String::from_utf8_lossy(&out.stdout);
+    assert!(
+        out.status.success(),
+        "{text}\n{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    assert!(text.contains("GE-Act fixture"), "{text}");
+    for case in [
+        "joint_forward",
+        "training_loss",
+        "robust_training_loss",
+        "action_sampling",
+        "vae_encode",
+    ] {
+        assert!(
+            text.contains(&format!("case {case} ")),
+            "{case} not run:\n{text}"
+        );
+    }
+    assert_eq!(text.matches("PASS").count(), 5, "{text}");
+}
