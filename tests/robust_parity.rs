@@ -8,8 +8,8 @@
 
 use std::path::Path;
 
-use robust_wam::robust::fixture::run_case;
 use robust_wam::wam::fastwam::fixture::Comparison;
+use robust_wam::wam::fastwam::robust_fixture::run_case;
 
 fn dir() -> &'static Path {
     Path::new(concat!(

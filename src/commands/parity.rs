@@ -15,12 +15,12 @@ use candle_core::{Device, DeviceLocation};
 use clap::Args;
 
 use crate::nn::kernels;
-use crate::robust::fixture::ROBUST_CASES;
 use crate::text::fixture::{
     is_umt5_fixture, Check, Umt5Comparison, Umt5Fixture, Umt5Tolerances, UMT5_CASES,
 };
 use crate::util::parse_device;
 use crate::wam::fastwam::fixture::{run_case_on, Comparison, CASES};
+use crate::wam::fastwam::robust_fixture::ROBUST_CASES;
 
 /// Which fixture layout `--fixture-dir` holds.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum)]
@@ -139,8 +139,13 @@ fn run_fastwam(args: &ParityArgs, device: &Device) -> anyhow::Result<()> {
     };
     report_cases(args, &cases, |case| {
         if ROBUST_CASES.contains(&case) {
-            crate::robust::fixture::run_case_on(&args.fixture_dir, case, args.tolerance, device)
-                .map_err(anyhow::Error::from)
+            crate::wam::fastwam::robust_fixture::run_case_on(
+                &args.fixture_dir,
+                case,
+                args.tolerance,
+                device,
+            )
+            .map_err(anyhow::Error::from)
         } else {
             run_case_on(&args.fixture_dir, case, args.tolerance, device)
                 .map_err(anyhow::Error::from)

@@ -13,7 +13,7 @@
 //! - query k takes the action stream's positional map at action step τ_j = min(j·Δ, L)
 //!   (1-indexed), i.e. 0-indexed action-step position τ_j − 1, see [`RobustConfig::tau`] and
 //!   [`RobustConfig::query_positions`]; the family maps that position to its own scheme
-//!   (FastWAM: its 1-D RoPE at that index);
+//!   (a 1-D RoPE at that index, or at index + 1 behind a state token);
 //! - target z*_{j,c} is the teacher target of frame t + j·Δ of camera c (clamped at the
 //!   episode's last frame, as the video sampler clamps), see [`RobustConfig::target_offsets`].
 //!

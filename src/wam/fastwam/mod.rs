@@ -15,6 +15,7 @@ pub mod checkpointing;
 pub mod config;
 pub mod fixture;
 pub mod mot;
+pub mod robust_fixture;
 pub mod stats;
 pub mod vae;
 pub mod video_dit;
