@@ -154,6 +154,34 @@ where
     })
 }
 
+/// The shard file names a safetensors index (`*.safetensors.index.json`) lists: its
+/// `weight_map` values, sorted and deduplicated. Every value must be a plain file name (no
+/// directory part), and there must be at least one. The error says what is wrong, without the
+/// path (the caller names the file).
+pub fn index_shard_names(index: &Path) -> Result<Vec<String>, String> {
+    let text = fs::read_to_string(index).map_err(|e| format!("cannot read: {e}"))?;
+    let v: serde_json::Value = serde_json::from_str(&text).map_err(|e| format!("not JSON: {e}"))?;
+    let map = v
+        .get("weight_map")
+        .and_then(|m| m.as_object())
+        .ok_or_else(|| "no \"weight_map\" object (not a safetensors index)".to_string())?;
+    let mut shards = map
+        .values()
+        .map(|s| match s.as_str() {
+            Some(n) if !n.is_empty() && !n.contains('/') && !n.contains('\\') && n != ".." => {
+                Ok(n.to_string())
+            }
+            _ => Err(format!("weight_map value {s} is not a plain file name")),
+        })
+        .collect::<Result<Vec<_>, _>>()?;
+    shards.sort_unstable();
+    shards.dedup();
+    if shards.is_empty() {
+        return Err("\"weight_map\" lists no shard".into());
+    }
+    Ok(shards)
+}
+
 /// SHA-256 of a file's bytes, as lowercase hex.
 pub fn sha256_file(path: &Path) -> io::Result<String> {
     let mut f = fs::File::open(path)?;

@@ -281,20 +281,11 @@ pub fn resolve_encoder(spec: &str, need_tokenizer: bool) -> Result<(PathBuf, Opt
                 )
             })?;
             if w.file_name().is_some_and(|n| n == index) {
-                let text = std::fs::read_to_string(&w)
-                    .with_context(|| format!("reading {}", w.display()))?;
-                let v: serde_json::Value = serde_json::from_str(&text)
-                    .with_context(|| format!("{}: not JSON", w.display()))?;
-                let mut shards: Vec<String> = v
-                    .get("weight_map")
-                    .and_then(|m| m.as_object())
-                    .with_context(|| format!("{}: no \"weight_map\"", w.display()))?
-                    .values()
-                    .filter_map(|s| s.as_str())
+                let shards: Vec<String> = crate::util::index_shard_names(&w)
+                    .map_err(|m| anyhow::anyhow!("{}: {m}", w.display()))?
+                    .into_iter()
                     .map(|s| format!("{prefix}{s}"))
                     .collect();
-                shards.sort();
-                shards.dedup();
                 let shards: Vec<&str> = shards.iter().map(String::as_str).collect();
                 resolve_model_files(spec, &shards, &[])
                     .with_context(|| format!("--text-encoder {spec:?}"))?;

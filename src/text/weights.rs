@@ -518,22 +518,10 @@ fn indexed_shards(dir: &Path) -> Result<Option<Vec<PathBuf>>, TextError> {
         path: index.clone(),
         msg,
     };
-    let text = std::fs::read_to_string(&index).map_err(|e| bad(format!("cannot read: {e}")))?;
-    let v: serde_json::Value =
-        serde_json::from_str(&text).map_err(|e| bad(format!("not JSON: {e}")))?;
-    let map = v
-        .get("weight_map")
-        .and_then(|m| m.as_object())
-        .ok_or_else(|| bad("no \"weight_map\" object (not a safetensors index)".into()))?;
-    let mut shards: Vec<&str> = map.values().filter_map(|s| s.as_str()).collect();
-    shards.sort_unstable();
-    shards.dedup();
-    if shards.is_empty() {
-        return Err(bad("\"weight_map\" lists no shard".into()));
-    }
+    let shards = crate::util::index_shard_names(&index).map_err(bad)?;
     let missing: Vec<&str> = shards
         .iter()
-        .copied()
+        .map(String::as_str)
         .filter(|s| !dir.join(s).is_file())
         .collect();
     if !missing.is_empty() {

@@ -60,29 +60,8 @@ pub fn weight_files(dir: &Path) -> Result<Vec<PathBuf>> {
             ),
         ));
     }
-    let text = std::fs::read_to_string(&ip).map_err(|e| io(&ip, e))?;
-    let v: serde_json::Value =
-        serde_json::from_str(&text).map_err(|e| ck(&ip, format!("not JSON: {e}")))?;
-    let map = v["weight_map"]
-        .as_object()
-        .ok_or_else(|| ck(&ip, "no `weight_map` object"))?;
-    let mut files: Vec<PathBuf> = vec![];
-    for f in map.values() {
-        let name = f
-            .as_str()
-            .ok_or_else(|| ck(&ip, "a weight_map value is not a file name"))?;
-        if name.contains('/') || name.contains("..") {
-            return Err(ck(
-                &ip,
-                format!("shard name `{name}` must be a plain file name"),
-            ));
-        }
-        let p = dir.join(name);
-        if !files.contains(&p) {
-            files.push(p);
-        }
-    }
-    Ok(files)
+    let shards = crate::util::index_shard_names(&ip).map_err(|m| ck(&ip, m))?;
+    Ok(shards.iter().map(|s| dir.join(s)).collect())
 }
 
 /// Read every tensor of a checkpoint directory (or of one `.safetensors` file) on the CPU.
@@ -171,22 +150,14 @@ pub fn save_dir(
         .or_insert_with(|| "0.32.0".into());
     let text = serde_json::to_string_pretty(&c).map_err(|e| WamError::Config(e.to_string()))?;
     let cp = dir.join("config.json");
-    let tmp = dir.join(".config.json.partial");
-    std::fs::write(&tmp, text).map_err(|e| io(&tmp, e))?;
-    std::fs::rename(&tmp, &cp).map_err(|e| io(&cp, e))?;
+    crate::util::atomic_write(&cp, text.as_bytes()).map_err(|e| io(&cp, e))?;
     let wp = dir.join(WEIGHTS);
-    let tmp = dir.join(format!(".{WEIGHTS}.partial"));
     let cpu: Vec<(String, Tensor)> = tensors
         .iter()
         .map(|(k, t)| Ok((k.clone(), t.to_device(&Device::Cpu)?)))
         .collect::<Result<_>>()?;
     let meta: HashMap<String, String> = [("format".to_string(), "pt".to_string())].into();
-    safetensors::tensor::serialize_to_file(
-        cpu.iter().map(|(k, t)| (k.as_str(), t)),
-        Some(meta),
-        &tmp,
-    )
-    .map_err(|e| ck(&tmp, e.to_string()))?;
-    std::fs::rename(&tmp, &wp).map_err(|e| io(&wp, e))?;
+    crate::util::write_safetensors(&wp, cpu.iter().map(|(k, t)| (k.as_str(), t)), Some(meta))
+        .map_err(|e| io(&wp, e))?;
     Ok(())
 }

@@ -591,28 +591,10 @@ fn weight_files(dir: &Path) -> Result<Vec<PathBuf>> {
             msg: format!("no {WEIGHTS_FILE} and no {WEIGHTS_INDEX_FILE} in the VAE folder"),
         });
     }
-    let ck = |msg: String| WamError::Checkpoint {
+    let shards = crate::util::index_shard_names(&index).map_err(|msg| WamError::Checkpoint {
         path: index.display().to_string(),
         msg,
-    };
-    let text = std::fs::read_to_string(&index).map_err(|source| WamError::Io {
-        path: index.display().to_string(),
-        source,
     })?;
-    let v: serde_json::Value =
-        serde_json::from_str(&text).map_err(|e| ck(format!("not JSON: {e}")))?;
-    let mut shards: Vec<&str> = v
-        .get("weight_map")
-        .and_then(|m| m.as_object())
-        .ok_or_else(|| ck("no \"weight_map\" object".into()))?
-        .values()
-        .map(|s| {
-            s.as_str()
-                .ok_or_else(|| ck(format!("weight_map value {s} is not a file name")))
-        })
-        .collect::<Result<_>>()?;
-    shards.sort();
-    shards.dedup();
     Ok(shards.into_iter().map(|s| dir.join(s)).collect())
 }
 
