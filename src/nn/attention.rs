@@ -14,11 +14,17 @@ pub const MASKED: f64 = -1e9;
 /// # Shapes
 /// any shape → same shape, `dtype`.
 pub fn mask_to_additive(allowed: &Tensor, dtype: DType) -> Result<Tensor> {
+    mask_to_bias(allowed, MASKED, dtype)
+}
+
+/// `(1 − m)·bias` from a 0/1 mask of any dtype (nonzero = allowed): 0 where allowed, `bias`
+/// elsewhere (GE-Act's text padding: −10000).
+pub fn mask_to_bias(allowed: &Tensor, bias: f64, dtype: DType) -> Result<Tensor> {
     let allowed = allowed
         .to_dtype(DType::F32)?
         .ne(0f64)?
         .to_dtype(DType::F32)?;
-    ((allowed - 1.0)? * (-MASKED))?.to_dtype(dtype)
+    ((allowed - 1.0)? * (-bias))?.to_dtype(dtype)
 }
 
 /// Split heads.

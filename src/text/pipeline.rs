@@ -33,13 +33,7 @@ impl FastWamTextEncoder {
         device: &Device,
     ) -> Result<Self, TextError> {
         let weights = Umt5Weights::open(encoder)?;
-        let tok_path = match tokenizer {
-            Some(p) => p.to_path_buf(),
-            None if encoder.is_file() => {
-                encoder.parent().map(Path::to_path_buf).unwrap_or_default()
-            }
-            None => encoder.to_path_buf(),
-        };
+        let tok_path = tokenizer_place(encoder, tokenizer);
         let tokenizer = Umt5Tokenizer::open(&tok_path, context_len)?;
         tokenizer.check_embedding_rows(weights.config().vocab)?;
         Ok(Self {
@@ -132,4 +126,14 @@ pub fn load_cached_context(
         });
     }
     Ok(emb.zeroed_context()?.to_dtype(DType::F32)?)
+}
+
+/// Where a tokenizer is looked for: `tokenizer` when given, else the encoder's directory (the
+/// weights file's parent, or the weights directory itself).
+pub(crate) fn tokenizer_place(encoder: &Path, tokenizer: Option<&Path>) -> PathBuf {
+    match tokenizer {
+        Some(p) => p.to_path_buf(),
+        None if encoder.is_file() => encoder.parent().map(Path::to_path_buf).unwrap_or_default(),
+        None => encoder.to_path_buf(),
+    }
 }

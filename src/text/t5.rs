@@ -95,13 +95,7 @@ impl GeActTextEncoder {
                     .into(),
             });
         }
-        let tok_path = match tokenizer {
-            Some(p) => p.to_path_buf(),
-            None if encoder.is_file() => {
-                encoder.parent().map(Path::to_path_buf).unwrap_or_default()
-            }
-            None => encoder.to_path_buf(),
-        };
+        let tok_path = super::pipeline::tokenizer_place(encoder, tokenizer);
         let tokenizer = Umt5Tokenizer::open_t5(&tok_path, max_len)?;
         tokenizer.check_embedding_rows(weights.config().vocab)?;
         Ok(Self {

@@ -81,6 +81,47 @@ pub fn randn(rng: &mut StdRng, shape: &[usize], dev: &candle_core::Device) -> Re
     Ok(Tensor::from_vec(v, shape.to_vec(), dev)?)
 }
 
+/// Seeded random parameters for synthetic configs and tests, drawn in key order from one
+/// `StdRng`: adaLN tables (`row_scaled`) ~ N(0,1)/√(last dim), `unscaled` keys ~ N(0,1),
+/// matrices ~ N(0,1)/√fan_in, 1-D weights 1 + 0.2N, other 1-D tensors 0.05N.
+pub fn random_params(
+    shapes: &BTreeMap<String, Vec<usize>>,
+    seed: u64,
+    device: &candle_core::Device,
+    row_scaled: impl Fn(&str) -> bool,
+    unscaled: impl Fn(&str) -> bool,
+) -> Result<HashMap<String, Tensor>> {
+    let mut rng = <StdRng as rand::SeedableRng>::seed_from_u64(seed);
+    let mut tensors = HashMap::new();
+    for (k, shape) in shapes {
+        let n: usize = shape.iter().product();
+        let z: Vec<f32> = (0..n).map(|_| normal(&mut rng)).collect();
+        let vals: Vec<f32> = if row_scaled(k) {
+            let d = *shape.last().unwrap_or(&1) as f32;
+            z.iter().map(|x| x / d.sqrt()).collect()
+        } else if unscaled(k) {
+            z
+        } else if shape.len() >= 2 {
+            let fan_in: usize = shape[1..].iter().product();
+            z.iter().map(|x| x / (fan_in as f32).sqrt()).collect()
+        } else if k.ends_with("weight") {
+            z.iter().map(|x| 1.0 + 0.2 * x).collect()
+        } else {
+            z.iter().map(|x| 0.05 * x).collect()
+        };
+        tensors.insert(k.clone(), Tensor::from_vec(vals, shape.clone(), device)?);
+    }
+    Ok(tensors)
+}
+
+/// Every variable of a `VarMap` with its key, sorted by key.
+pub fn sorted_vars(vars: &candle_nn::VarMap) -> Vec<(String, Var)> {
+    let data = vars.data().lock().expect("varmap lock");
+    let mut v: Vec<(String, Var)> = data.iter().map(|(k, v)| (k.clone(), v.clone())).collect();
+    v.sort_by(|a, b| a.0.cmp(&b.0));
+    v
+}
+
 /// Compare tensors against the expected key → shape list; every difference is one line of the
 /// error (missing, unexpected, mis-shaped).
 pub fn check_strict(

@@ -255,24 +255,13 @@ impl FastWam {
     /// Random init (for synthetic configs and tests): modulation ~ N(0,1)/sqrt(D), matrices
     /// ~ N(0,1)/sqrt(fan_in), 1-D weights 1 + 0.2N, biases 0.05N, from a seeded RNG.
     pub fn random(cfg: &FastWamConfig, seed: u64, device: &Device, dtype: DType) -> Result<Self> {
-        let mut rng = <StdRng as rand::SeedableRng>::seed_from_u64(seed);
-        let mut tensors = HashMap::new();
-        for (k, shape) in cfg.param_shapes() {
-            let n: usize = shape.iter().product();
-            let z: Vec<f32> = (0..n).map(|_| normal(&mut rng)).collect();
-            let vals: Vec<f32> = if k.ends_with("modulation") {
-                let d = *shape.last().unwrap_or(&1) as f32;
-                z.iter().map(|x| x / d.sqrt()).collect()
-            } else if shape.len() >= 2 {
-                let fan_in: usize = shape[1..].iter().product();
-                z.iter().map(|x| x / (fan_in as f32).sqrt()).collect()
-            } else if k.ends_with("weight") {
-                z.iter().map(|x| 1.0 + 0.2 * x).collect()
-            } else {
-                z.iter().map(|x| 0.05 * x).collect()
-            };
-            tensors.insert(k, Tensor::from_vec(vals, shape, device)?);
-        }
+        let tensors = crate::wam::random_params(
+            &cfg.param_shapes(),
+            seed,
+            device,
+            |k| k.ends_with("modulation"),
+            |_| false,
+        )?;
         Self::from_tensors(cfg, tensors, "<random init>", device, dtype)
     }
 
@@ -299,10 +288,7 @@ impl FastWam {
 
     /// Every parameter with its checkpoint key, sorted by key.
     pub fn named_vars(&self) -> Vec<(String, Var)> {
-        let data = self.vars.data().lock().expect("varmap lock");
-        let mut v: Vec<(String, Var)> = data.iter().map(|(k, v)| (k.clone(), v.clone())).collect();
-        v.sort_by(|a, b| a.0.cmp(&b.0));
-        v
+        crate::wam::sorted_vars(&self.vars)
     }
 
     /// All parameters as plain tensors under the reference's keys (for saving).

@@ -97,12 +97,7 @@ pub fn resolve_config(dir: &Path, model: Option<&GeActDitConfig>) -> Result<GeAc
                 ))
             })?;
             // the rest of the architecture must agree too
-            let mut a = merged.clone();
-            let mut b = m.clone();
-            a.other.clear();
-            b.other.clear();
-            b.action_out_channels = b.action_out_channels.or(a.action_out_channels);
-            a.action_out_channels = a.action_out_channels.or(b.action_out_channels);
+            let (a, b) = (merged.architecture(), m.architecture());
             if a != b {
                 return Err(WamError::Config(format!(
                     "{}/config.json describes another model than the model config:\n  config.json: {}\n  model config: {}",

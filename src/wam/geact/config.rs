@@ -158,6 +158,17 @@ impl GeActDitConfig {
         self.action_out_channels.unwrap_or(self.a_in())
     }
 
+    /// The architecture alone: without the keys that do not change the math (`other`), and
+    /// with `action_out_channels` resolved (unset = `action_in_channels`), so two configs of the
+    /// same model compare equal.
+    pub fn architecture(&self) -> Self {
+        Self {
+            other: BTreeMap::new(),
+            action_out_channels: self.action_out_channels.or(self.action_in_channels),
+            ..self.clone()
+        }
+    }
+
     /// Fill the action-expert settings a real `config.json` lacks from `from` (the model
     /// YAML); a value both give must agree.
     pub fn with_action_settings(mut self, from: &GeActDitConfig) -> Result<Self> {

@@ -448,7 +448,6 @@ pub fn run_action_sampling(fx: &GeActFixture, tol: f64) -> Result<Vec<Comparison
         .reshape((bv, p, c, h, w))?
         .permute((0, 2, 1, 3, 4))?
         .contiguous()?;
-    let hw = h * w;
     let vn = fx.get("input.video_noise")?;
     let fut = vn.dim(2)? - p;
     let obs = GeActObservation {
@@ -464,7 +463,6 @@ pub fn run_action_sampling(fx: &GeActFixture, tol: f64) -> Result<Vec<Comparison
     let mut out = vec![];
     let fut_noise = vn.narrow(2, p, fut)?;
     let packed = super::wam::pack_latents(&Tensor::cat(&[&mem, &fut_noise], 2)?)?;
-    let _ = hw;
     let mut pairs: Vec<(String, Tensor)> = vec![
         ("output.action".into(), action),
         ("intermediate.vae_mode_raw".into(), post.mean.clone()),

@@ -15,6 +15,7 @@ use candle_nn::{VarBuilder, VarMap};
 
 use super::config::GeActDitConfig;
 use super::tables;
+use crate::nn::attention::mask_to_bias;
 use crate::nn::{gelu_tanh, layer_norm, multi_head_attention, rms_norm, Linear};
 use crate::wam::{check_strict, Result, WamError};
 
@@ -477,10 +478,7 @@ impl GeActDit {
 
     /// Every parameter with its checkpoint key, sorted by key.
     pub fn named_vars(&self) -> Vec<(String, Var)> {
-        let data = self.vars.data().lock().expect("varmap lock");
-        let mut v: Vec<(String, Var)> = data.iter().map(|(k, v)| (k.clone(), v.clone())).collect();
-        v.sort_by(|a, b| a.0.cmp(&b.0));
-        v
+        crate::wam::sorted_vars(&self.vars)
     }
 
     /// All parameters as plain tensors under the checkpoint keys.
@@ -574,15 +572,8 @@ impl GeActDit {
             .broadcast_add(&u.reshape((1, v.n_view, 1, d))?)?
             .reshape((bv, s, d))?;
         let ctx = self.caption_projection(&v.text.to_dtype(dt)?)?;
-        let m = v
-            .text_mask
-            .to_dtype(DType::F32)?
-            .ne(0f64)?
-            .to_dtype(DType::F32)?;
         let bias =
-            ((m - 1.0)? * (-TEXT_PAD_BIAS))?
-                .to_dtype(dt)?
-                .reshape((b, 1, 1, v.text.dim(1)?))?;
+            mask_to_bias(v.text_mask, TEXT_PAD_BIAS, dt)?.reshape((b, 1, 1, v.text.dim(1)?))?;
         let rope = self.video_rope(v.frames, v.height, v.width)?;
         let mut outs = Vec::with_capacity(self.blocks.len());
         for blk in &self.blocks {

@@ -7,7 +7,6 @@
 
 use std::collections::HashMap;
 
-use candle_core::backprop::GradStore;
 use candle_core::{DType, Device, Tensor, Var};
 use rand::rngs::StdRng;
 use rand::Rng;
@@ -282,11 +281,7 @@ impl GeAct {
     /// Wrap a loaded transformer with its recipe (the DiT configs must agree).
     pub fn new(dit: GeActDit, cfg: &GeActConfig) -> Result<Self> {
         cfg.validate()?;
-        let mut a = dit.config().clone();
-        let mut b = cfg.dit.clone();
-        a.other.clear();
-        b.other.clear();
-        if a != b {
+        if dit.config().architecture() != cfg.dit.architecture() {
             return Err(WamError::Config(
                 "the loaded transformer's config differs from the model config's `dit:`".into(),
             ));
@@ -301,26 +296,13 @@ impl GeAct {
     /// `view_embed` ~ N(0,1), matrices ~ N(0,1)/√fan_in, 1-D weights 1 + 0.2N, biases 0.05N.
     pub fn random(cfg: &GeActConfig, seed: u64, device: &Device, dtype: DType) -> Result<Self> {
         cfg.validate()?;
-        let mut rng = <StdRng as rand::SeedableRng>::seed_from_u64(seed);
-        let mut tensors = HashMap::new();
-        for (k, shape) in cfg.dit.param_shapes() {
-            let n: usize = shape.iter().product();
-            let z: Vec<f32> = (0..n).map(|_| crate::wam::normal(&mut rng)).collect();
-            let vals: Vec<f32> = if k.ends_with("scale_shift_table") {
-                let d = *shape.last().unwrap_or(&1) as f32;
-                z.iter().map(|x| x / d.sqrt()).collect()
-            } else if k == "view_embed" {
-                z
-            } else if shape.len() >= 2 {
-                let fan_in: usize = shape[1..].iter().product();
-                z.iter().map(|x| x / (fan_in as f32).sqrt()).collect()
-            } else if k.ends_with("weight") {
-                z.iter().map(|x| 1.0 + 0.2 * x).collect()
-            } else {
-                z.iter().map(|x| 0.05 * x).collect()
-            };
-            tensors.insert(k, Tensor::from_vec(vals, shape, device)?);
-        }
+        let tensors = crate::wam::random_params(
+            &cfg.dit.param_shapes(),
+            seed,
+            device,
+            |k| k.ends_with("scale_shift_table"),
+            |k| k == "view_embed",
+        )?;
         let dit = GeActDit::from_tensors(&cfg.dit, tensors, "<random init>", device, dtype)?;
         Self::new(dit, cfg)
     }
@@ -669,16 +651,4 @@ impl WorldActionModel for GeAct {
             ))),
         }
     }
-}
-
-/// Gradients of every trainable tensor by key (missing = not in the graph).
-pub fn grads_by_key(model: &GeAct, grads: &GradStore) -> Vec<(String, Option<Tensor>)> {
-    model
-        .trainable_vars()
-        .into_iter()
-        .map(|(k, v)| {
-            let g = grads.get(v.as_tensor()).cloned();
-            (k, g)
-        })
-        .collect()
 }
