@@ -117,6 +117,8 @@ fn build(case: &Case) -> Policy {
     let unit = |dim: usize| MinMax {
         min: vec![-1.0; dim],
         max: vec![1.0; dim],
+        q01: None,
+        q99: None,
     };
     let spec = PolicySpec {
         family: "fastwam".into(),
@@ -131,13 +133,16 @@ fn build(case: &Case) -> Policy {
             dim: mcfg.video_dit_config.text_dim,
         },
         vae: root().join("tests/fixtures/fastwam/vae_encode.safetensors"),
-        vae_config: tiny_vae(),
+        vae_config: serde_json::to_value(tiny_vae()).expect("vae config"),
         dataset: root().join("tests/fixtures/datasets/mw-v30-image"),
         split: None,
     };
+    let vae = robust_wam::policy::load_vae(&spec.vae, &tiny_vae(), &device).expect("tiny VAE");
+    let model = Box::new(robust_wam::wam::fastwam::policy::FastWamPolicy::new(
+        model, vae,
+    ));
     Policy::assemble(
         model,
-        mcfg,
         extra,
         spec,
         Path::new(case.config),

@@ -11,11 +11,14 @@ use robust_wam::data::LeRobotDataset;
 use robust_wam::policy::TextSpec;
 use robust_wam::robust::Ablation;
 use robust_wam::train::config::FinetuneConfig;
-use robust_wam::train::data::{text_stand_in, LeRobotSource, SourceSpec};
+use robust_wam::train::data::{
+    text_stand_in, LeRobotSource, LeRobotWindows, Normalization, SourceSpec,
+};
 use robust_wam::train::run::{RunDir, RunMode};
 use robust_wam::train::trainer::{BatchSource, LoopConfig, Trainer};
 use robust_wam::util::ProgressMode;
 use robust_wam::wam::fastwam::config::FastWamConfig;
+use robust_wam::wam::fastwam::data::FastWamBatcher;
 use robust_wam::wam::fastwam::vae::{VaeConfig, WanVaeEncoder};
 use robust_wam::wam::fastwam::FastWam;
 use robust_wam::wam::WorldActionModel;
@@ -59,8 +62,6 @@ fn tiny_pipeline_builds_batches_and_trains() {
     let ds = LeRobotDataset::open(&root().join(&cfg.data.dataset)).unwrap();
     let spec = SourceSpec {
         batch_size: 2,
-        horizon: model.action_horizon(),
-        ratio: cfg.data.action_video_freq_ratio,
         video_cameras: cfg.data.video_cameras.clone(),
         image_size: cfg.data.image_size,
         action_key: cfg.data.action_key.clone(),
@@ -71,11 +72,18 @@ fn tiny_pipeline_builds_batches_and_trains() {
         },
         delta_action_dims: vec![],
         seed: 3,
+        normalization: Normalization::MinMax,
     };
-    let mut src =
-        LeRobotSource::new(ds, None, cfg.robust.clone(), tiny_vae(), spec, Device::Cpu).unwrap();
+    let batcher = FastWamBatcher::new(
+        tiny_vae(),
+        model.action_horizon(),
+        cfg.data.action_video_freq_ratio,
+        10,
+    );
+    let windows = LeRobotWindows::new(ds, None, cfg.robust.clone(), spec, Device::Cpu).unwrap();
+    let mut src: LeRobotSource<FastWam, _> = LeRobotSource::new(windows, batcher);
     // the window order is a pure function of the position
-    assert_eq!(src.window(5), src.window(5));
+    assert_eq!(src.data.window(5), src.data.window(5));
     let (b, z) = src.get(0).unwrap();
     assert!(z.is_none());
     assert_eq!(b.clean_latents.dims(), [2, 48, 3, 4, 8]);
@@ -169,8 +177,6 @@ fn strided_targets_train_on_the_windows_that_have_them() {
     cfg.validate_against(&facts).unwrap();
     let spec = SourceSpec {
         batch_size: 2,
-        horizon: model.action_horizon(),
-        ratio: cfg.data.action_video_freq_ratio,
         video_cameras: cfg.data.video_cameras.clone(),
         image_size: cfg.data.image_size,
         action_key: cfg.data.action_key.clone(),
@@ -181,21 +187,22 @@ fn strided_targets_train_on_the_windows_that_have_them() {
         },
         delta_action_dims: vec![],
         seed: 3,
+        normalization: Normalization::MinMax,
     };
-    let mut src = LeRobotSource::new(
-        ds,
-        Some(targets),
-        cfg.robust.clone(),
+    let batcher = FastWamBatcher::new(
         tiny_vae(),
-        spec,
-        Device::Cpu,
-    )
-    .unwrap();
+        model.action_horizon(),
+        cfg.data.action_video_freq_ratio,
+        10,
+    );
+    let windows =
+        LeRobotWindows::new(ds, Some(targets), cfg.robust.clone(), spec, Device::Cpu).unwrap();
+    let mut src: LeRobotSource<FastWam, _> = LeRobotSource::new(windows, batcher);
     let want: usize = lens.iter().map(|(_, l)| l.div_ceil(2)).sum();
-    assert_eq!(src.num_windows(), want);
+    assert_eq!(src.data.num_windows(), want);
     assert!(want < 552);
     for n in 0..want as u64 {
-        let (_, t) = src.window(n);
+        let (_, t) = src.data.window(n);
         assert_eq!(
             t % 2,
             0,

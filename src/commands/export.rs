@@ -22,8 +22,7 @@ use crate::policy::{
 };
 use crate::robust::{RobustParams, KEY_HEAD_BIAS, KEY_HEAD_WEIGHT, KEY_QUERIES};
 use crate::train::config::FinetuneConfig;
-use crate::wam::fastwam::config::FastWamConfig;
-use crate::wam::fastwam::{FastWam, FastWamObservation};
+use crate::wam::fastwam::FastWam;
 use crate::wam::WorldActionModel;
 
 /// Arguments of `robust-wam export`.
@@ -39,11 +38,12 @@ pub struct ExportArgs {
     /// The run's config (default: `config.yaml` two levels above the checkpoint).
     #[arg(long)]
     pub config: Option<PathBuf>,
-    /// Also write `fastwam.pt`: the WAM tensors in the reference's own checkpoint payload
-    /// (`FastWAM.save_checkpoint`: `mot`, `proprio_encoder`, `step`, `torch_dtype`), loadable by
-    /// the reference codebase. It holds no queries (the reference has none): for a baseline run
-    /// it is the whole model.
-    #[arg(long)]
+    /// Also write the WAM in the reference's own checkpoint format, loadable by the reference
+    /// codebase: FastWAM → `fastwam.pt` (`FastWAM.save_checkpoint`'s payload: `mot`,
+    /// `proprio_encoder`, `step`, `torch_dtype`); GE-Act → `transformer/` (the diffusers
+    /// directory `save_pretrained` writes: `config.json` + `diffusion_pytorch_model.safetensors`).
+    /// It holds no queries (the references have none): for a baseline run it is the whole model.
+    #[arg(long, visible_alias = "reference-format")]
     pub reference_pt: bool,
     /// Reference the VAE by this Hugging Face id (`org/name[@rev][:file]`, e.g.
     /// `Wan-AI/Wan2.2-TI2V-5B`) instead of copying the run's VAE file into the export.
@@ -85,19 +85,39 @@ fn portable_spec(
             spec.vae = PathBuf::from(id);
         }
         None if is_hub_id(&spec.vae) => {}
+        None if run_root.join(&spec.vae).is_dir() => {
+            // a diffusers VAE directory (GE-Act's LTX VAE): config.json + the weights
+            let src = run_root.join(&spec.vae);
+            let dst = dir.join("vae");
+            copy_dir(&src, &dst).with_context(|| {
+                format!(
+                    "copying the VAE directory {} into the export (or pass --vae-id \
+                     ORG/NAME:vae to reference it by its hub id)",
+                    src.display()
+                )
+            })?;
+            spec.vae = PathBuf::from("vae");
+        }
         None => {
             let src = run_root.join(&spec.vae); // absolute in a run's policy.json
             let name = vae_name(&src);
             std::fs::copy(&src, dir.join(&name)).with_context(|| {
                 format!(
-                    "copying the VAE {} into the export (or pass --vae-id ORG/NAME to                      reference it by its hub id)",
+                    "copying the VAE {} into the export (or pass --vae-id ORG/NAME to \
+                     reference it by its hub id)",
                     src.display()
                 )
             })?;
             spec.vae = PathBuf::from(name);
         }
     }
+    let t5 = matches!(spec.text, TextSpec::T5Cache { .. });
     if let TextSpec::Umt5Cache {
+        dir: cache,
+        context_len,
+        enc_id,
+    }
+    | TextSpec::T5Cache {
         dir: cache,
         context_len,
         enc_id,
@@ -112,12 +132,20 @@ fn portable_spec(
         match tasks {
             Ok(tasks) => {
                 for t in &tasks {
-                    let prompt = crate::text::fastwam_prompt(t)?;
+                    // umT5: FastWAM's template; T5: GE-Act's caption, the task as is
+                    let prompt = if t5 {
+                        t.clone()
+                    } else {
+                        crate::text::fastwam_prompt(t)?
+                    };
                     let (pt, st) = crate::text::cache_paths(&src, &prompt, *context_len, enc_id);
-                    let f = [pt, st].into_iter().find(|f| f.is_file()).with_context(|| {
+                    let cands = if t5 { vec![st] } else { vec![pt, st] };
+                    let f = cands.into_iter().find(|f| f.is_file()).with_context(|| {
                         format!(
-                            "the text-embedding cache {} has no embedding of the task {t:?}; run                              `robust-wam encode-text --dataset DATASET --out {}`",
+                            "the text-embedding cache {} has no embedding of the task {t:?}; run \
+                             `robust-wam encode-text{} --dataset DATASET --out {}`",
                             src.display(),
+                            if t5 { " --encoder t5" } else { "" },
                             src.display()
                         )
                     })?;
@@ -155,8 +183,23 @@ fn portable_spec(
     Ok(spec)
 }
 
-/// The export's sub-directory holding the umT5 embeddings of its dataset's tasks.
+/// The export's sub-directory holding the text embeddings of its dataset's tasks.
 pub const TEXT_DIR: &str = "text_embeds";
+
+/// Copy a directory's files (recursively) into `dst` (created).
+fn copy_dir(src: &Path, dst: &Path) -> std::io::Result<()> {
+    std::fs::create_dir_all(dst)?;
+    for e in std::fs::read_dir(src)? {
+        let e = e?;
+        let to = dst.join(e.file_name());
+        if e.file_type()?.is_dir() {
+            copy_dir(&e.path(), &to)?;
+        } else {
+            std::fs::copy(e.path(), &to)?;
+        }
+    }
+    Ok(())
+}
 
 /// Files 0644 and directories 0755 (an export is shared: readable by everyone, no private
 /// modes from a temporary file).
@@ -210,7 +253,7 @@ fn final_metrics(run_root: &Path) -> Vec<(String, Vec<(String, f64)>)> {
 fn model_card(
     cfg: &FinetuneConfig,
     spec: &PolicySpec,
-    mcfg: &FastWamConfig,
+    horizon: usize,
     k: usize,
     step: u64,
     run_root: &Path,
@@ -238,7 +281,7 @@ fn model_card(
         "frame_stride": r.frame_stride,
         "cameras": spec.video_cameras,
         "image_size": spec.image_size,
-        "action_horizon": mcfg.action_horizon,
+        "action_horizon": horizon,
         "action_dim": spec.action_stats.dim(),
         "proprio_dim": spec.state_stats.dim(),
         "dtype": cfg.model.dtype,
@@ -280,7 +323,7 @@ tags:
     md += &format!(
         "# {}
 
-A {} World-Action Model post-trained with Robust-WAM (learnable query tokens in          the action stream aligned to frozen DINOv3 CLS targets of future frames), exported by          robust-wam {}.
+A {} World-Action Model post-trained with Robust-WAM (learnable query tokens in the action stream aligned to frozen DINOv3 CLS targets of future frames), exported by robust-wam {}.
 
 ## Recipe
 
@@ -305,7 +348,7 @@ A {} World-Action Model post-trained with Robust-WAM (learnable query tokens in 
         ),
         ("λ_align", format!("{}", r.effective_lambda())),
         ("Δ (frame stride)", r.frame_stride.to_string()),
-        ("action horizon L", mcfg.action_horizon.to_string()),
+        ("action horizon L", horizon.to_string()),
         (
             "base checkpoint",
             base.clone().unwrap_or_else(|| "random init".into()),
@@ -434,7 +477,7 @@ pub fn run(args: ExportArgs) -> anyhow::Result<()> {
         .filter(|(k, _)| k.as_str() != KEY_QUERIES)
         .map(|(k, t)| (k.clone(), t.clone()))
         .collect();
-    let mcfg = read_model_config(&run_mcfg)?;
+    let horizon = super::finetune::model_facts(&cfg, &run_mcfg)?.horizon;
     // everything is written into a temporary sibling directory, verified there and renamed to
     // --out at the end: a failure or a kill never leaves a complete-looking export
     let staging = Staging::new(&args.out)?;
@@ -464,10 +507,10 @@ pub fn run(args: ExportArgs) -> anyhow::Result<()> {
             "C": r.num_cameras(),
             "cameras": r.cameras,
             "frame_stride": r.frame_stride,
-            "action_horizon": mcfg.action_horizon,
+            "action_horizon": horizon,
             "ablation": r.ablation,
             "query_index": "k = (j-1)*C + (c-1), 0-indexed, j = future frame 1..T_f, c = camera 1..C",
-            "positions": r.query_positions(mcfg.action_horizon),
+            "positions": r.query_positions(horizon),
             "positions_meaning": "0-indexed action step tau_j - 1, tau_j = min(j*delta, L); null = identity rotation",
         });
         let mpath = dir.join(ROBUST_JSON);
@@ -494,7 +537,7 @@ pub fn run(args: ExportArgs) -> anyhow::Result<()> {
         }
     }
     let wam_for_pt = args.reference_pt.then(|| wam.clone());
-    let max_diff = verify_actions(&dir, &mcfg, wam, &all, &cfg)?;
+    let max_diff = verify_actions(&dir, wam, &mp, &all, &cfg)?;
     if let Some(w) = wam_for_pt {
         let sp = ck.join("training_state/state.json");
         let state: crate::train::run::TrainingState = serde_json::from_str(
@@ -503,19 +546,15 @@ pub fn run(args: ExportArgs) -> anyhow::Result<()> {
         .with_context(|| sp.display().to_string())?;
         let step = state.step as i64;
         let dt = crate::policy::weights_dtype(w.values());
-        let m = FastWam::from_tensors(&mcfg, w, "checkpoint", &Device::Cpu, dt)?;
-        let pt = dir.join("fastwam.pt");
-        m.save_checkpoint(&pt, step)?;
-        FastWam::load(&mcfg, &pt, &Device::Cpu, candle_core::DType::F32)
-            .context("the written fastwam.pt does not load back")?;
+        let name = write_reference(&cfg.model.family, &run_mcfg, w, &dir, step, dt)?;
         println!(
-            "wrote {} (the reference's payload, step {step}; no queries)",
-            args.out.join("fastwam.pt").display()
+            "wrote {} (the reference's format, step {step}; no queries)",
+            args.out.join(name).display()
         );
     }
     let step = crate::train::run::read_state(&ck).map_or(0, |s| s.step);
     let k = kept.get(KEY_QUERIES).map_or(0, |q| q.dims()[0]);
-    let (card_json, card_md) = model_card(&cfg, &spec, &mcfg, k, step, &run_root);
+    let (card_json, card_md) = model_card(&cfg, &spec, horizon, k, step, &run_root);
     for (name, bytes) in [
         (
             "config.json",
@@ -712,13 +751,67 @@ fn randn(seed: u64, dims: &[usize], dev: &Device) -> anyhow::Result<Tensor> {
     Ok(seeded_noise(seed, (1, 1, n), dev)?.reshape(dims)?)
 }
 
+/// The WAM tensors in the family's reference format inside `dir`, loaded back to check;
+/// returns the written name.
+fn write_reference(
+    family: &str,
+    model_config: &Path,
+    w: HashMap<String, Tensor>,
+    dir: &Path,
+    step: i64,
+    dt: candle_core::DType,
+) -> anyhow::Result<&'static str> {
+    match family {
+        "geact" => {
+            let cfg = crate::wam::geact::policy::read_config(model_config)?;
+            let dit = crate::wam::geact::GeActDit::from_tensors(
+                &cfg.dit,
+                w,
+                "checkpoint",
+                &Device::Cpu,
+                dt,
+            )?;
+            let m = crate::wam::geact::GeAct::new(dit, &cfg)?;
+            let out = dir.join("transformer");
+            m.save_checkpoint(&out, step)?;
+            crate::wam::geact::checkpoint::load_dir(
+                &out,
+                Some(&cfg.dit),
+                &Device::Cpu,
+                candle_core::DType::F32,
+            )
+            .context("the written transformer/ does not load back")?;
+            Ok("transformer")
+        }
+        _ => {
+            let mcfg = read_model_config(model_config)?;
+            let m = FastWam::from_tensors(&mcfg, w, "checkpoint", &Device::Cpu, dt)?;
+            let pt = dir.join("fastwam.pt");
+            m.save_checkpoint(&pt, step)?;
+            FastWam::load(&mcfg, &pt, &Device::Cpu, candle_core::DType::F32)
+                .context("the written fastwam.pt does not load back")?;
+            Ok("fastwam.pt")
+        }
+    }
+}
+
+/// A seeded synthetic RGB image (the verification's input).
+fn synthetic_image(seed: u64, [h, w]: [usize; 2]) -> image::RgbImage {
+    use rand::{Rng, SeedableRng};
+    let mut rng = rand::rngs::StdRng::seed_from_u64(seed);
+    image::RgbImage::from_fn(w as u32, h as u32, |_, _| {
+        image::Rgb([rng.gen(), rng.gen(), rng.gen()])
+    })
+}
+
 /// Sample actions from the export (loaded as a policy) and from the training-time model (the
 /// checkpoint's WAM tensors + its queries placed by the run's config) for the same synthetic
-/// observation and noise; they must be bit-identical. Returns the max |Δ| (0).
+/// observation (seeded images per camera, state and text context) and noise; they must be
+/// bit-identical. Returns the max |Δ| (0).
 fn verify_actions(
     out: &Path,
-    mcfg: &FastWamConfig,
     wam: HashMap<String, Tensor>,
+    weights: &Path,
     all: &BTreeMap<String, Tensor>,
     cfg: &FinetuneConfig,
 ) -> anyhow::Result<f64> {
@@ -726,31 +819,43 @@ fn verify_actions(
     let policy = Policy::load(out, &dev).context("the export does not load as a policy")?;
     // the training-time model in its training dtype (bf16 for a bf16 run)
     let dtype = crate::policy::weights_dtype(wam.values());
-    let train_model = FastWam::from_tensors(mcfg, wam, "checkpoint", &dev, dtype)
-        .context("the checkpoint's WAM does not load strictly into the model")?;
+    let vae = crate::policy::vae_path(policy.spec(), out, &PolicyOptions::default())?;
+    let train_model = crate::wam::policy_model(
+        policy.spec(),
+        &out.join(MODEL_CONFIG),
+        wam,
+        weights,
+        &vae,
+        &dev,
+        dtype,
+    )
+    .context("the checkpoint's WAM does not load strictly into the model")?;
     let extra = if cfg.robust.num_queries() > 0 {
         let p = RobustParams::from_tensors(all, &cfg.robust, train_model.action_width(), dtype)?;
-        Some(p.extra_tokens(&cfg.robust, train_model.action_horizon())?)
+        Some(p.extra_tokens(&cfg.robust, train_model.horizon())?)
     } else {
         None
     };
-    let v = &mcfg.video_dit_config;
-    let [h, w] = policy.spec().image_size;
-    let c = policy.spec().video_cameras.len();
-    let text_len = policy.spec().text.context_len();
-    let obs = FastWamObservation {
-        first_frame_latents: randn(1, &[1, v.in_dim, 1, h / 16, w * c / 16], &dev)?,
-        context: randn(2, &[1, text_len, v.text_dim], &dev)?,
-        context_mask: Tensor::ones((1, text_len), candle_core::DType::U8, &dev)?,
-        proprio: randn(3, &[1, mcfg.proprio_dim], &dev)?,
-    };
-    let noise = seeded_noise(42, (1, policy.horizon(), policy.action_dim()), &dev)?;
+    let spec = policy.spec();
+    let images: Vec<image::RgbImage> = (0..spec.video_cameras.len())
+        .map(|i| synthetic_image(10 + i as u64, spec.image_size))
+        .collect();
+    let text_len = spec.text.context_len();
+    let context = randn(2, &[text_len, train_model.text_dim()], &dev)?;
+    let mask = Tensor::ones(text_len, candle_core::DType::U8, &dev)?;
+    let state: Vec<f32> = randn(3, &[policy.state_dim()], &dev)?.to_vec1()?;
+    let obs = policy
+        .model()
+        .prepare(&images, spec.image_size, &state, &context, &mask, 42)?;
+    let noise = seeded_noise(42, (1, policy.horizon(), policy.output_dim()), &dev)?;
     let a = policy
-        .sample(&obs, &noise)?
+        .sample(std::slice::from_ref(&obs), &noise)?
+        .to_dtype(candle_core::DType::F32)?
         .flatten_all()?
         .to_vec1::<f32>()?;
     let b = train_model
-        .sample_actions(&obs, &noise, policy.steps(), extra.as_ref())?
+        .sample(&[obs], &noise, policy.steps(), extra.as_ref())?
+        .to_dtype(candle_core::DType::F32)?
         .flatten_all()?
         .to_vec1::<f32>()?;
     let max = a
@@ -805,7 +910,7 @@ pub fn policy_from_checkpoint(
         .with_context(|| format!("the run's config {}", cfg_path.display()))?;
     let (pp, mp) = run_policy_files(run_root)?;
     let spec = PolicySpec::read(&pp)?;
-    let mcfg = read_model_config(&mp)?;
+    let horizon = super::finetune::model_facts(&cfg, &mp)?.horizon;
     let wp = ck.join(MODEL_WEIGHTS);
     let mut tensors: HashMap<String, Tensor> =
         candle_core::safetensors::load(&wp, device).with_context(|| wp.display().to_string())?;
@@ -822,10 +927,11 @@ pub fn policy_from_checkpoint(
     tensors.remove(KEY_HEAD_BIAS);
     let queries = tensors.remove(KEY_QUERIES);
     let dtype = crate::policy::weights_dtype(tensors.values());
-    let model = FastWam::from_tensors(&mcfg, tensors, &wp.display().to_string(), device, dtype)?;
+    let vae = crate::policy::vae_path(&spec, run_root, opts)?;
+    let model = crate::wam::policy_model(&spec, &mp, tensors, &wp, &vae, device, dtype)?;
     let extra = match queries {
         Some(q) => {
-            let positions = cfg.robust.query_positions(mcfg.action_horizon);
+            let positions = cfg.robust.query_positions(horizon);
             if positions.len() != q.dims()[0] {
                 bail!(
                     "{}: {} query tokens, but the run's config {} places {}",
@@ -835,14 +941,16 @@ pub fn policy_from_checkpoint(
                     positions.len()
                 );
             }
-            Some(crate::wam::ExtraActionTokens {
-                tokens: q.to_dtype(model.dtype())?.unsqueeze(0)?, // [1, K, d]
+            Some(crate::policy::queries_as_extra(
+                &q,
                 positions,
-            })
+                model.as_ref(),
+                &wp,
+            )?)
         }
         None => None,
     };
     Ok(Policy::assemble(
-        model, mcfg, extra, spec, run_root, device, opts,
+        model, extra, spec, run_root, device, opts,
     )?)
 }

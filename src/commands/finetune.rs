@@ -9,20 +9,22 @@ use anyhow::Context;
 use candle_core::DType;
 use clap::Args;
 
-use crate::policy::{load_vae, PolicySpec, TextSpec, MODEL_CONFIG, POLICY_JSON};
+use crate::policy::{PolicySpec, TextSpec, MODEL_CONFIG, POLICY_JSON};
 use crate::robust::RobustParams;
 use crate::targets::Targets;
 use crate::train::config::{DataFacts, FinetuneConfig, TextSource};
-use crate::train::data::{LeRobotSource, SourceSpec};
+use crate::train::data::{LeRobotSource, LeRobotWindows, SourceSpec, WindowBatcher};
+use crate::train::family::{TrainFamily, VaeRef};
 use crate::train::prefetch::Prefetch;
 use crate::train::run::{RunDir, RunMode};
 use crate::train::trainer::BatchSource;
 use crate::train::trainer::{LoopConfig, Trainer};
 use crate::util::{parse_device_from, ProgressMode};
-use crate::wam::fastwam::config::FastWamConfig;
-use crate::wam::fastwam::vae::VaeConfig;
-use crate::wam::fastwam::FastWam;
+use crate::wam::fastwam::train::FastWamFamily;
+use crate::wam::geact::train::GeActFamily;
 use crate::wam::WorldActionModel;
+
+pub use crate::wam::fastwam::train::{checkpoint_file, CHECKPOINT_FILE_NAMES};
 
 /// Arguments of `robust-wam finetune`.
 #[derive(Debug, Args)]
@@ -94,19 +96,30 @@ pub fn run(args: FinetuneArgs) -> anyhow::Result<()> {
 }
 
 fn run_inner(args: FinetuneArgs) -> anyhow::Result<()> {
-    let mut cfg = resolved_config(&args)?;
+    let cfg = resolved_config(&args)?;
     if args.print_config {
         print!("{}", cfg.to_yaml());
         return Ok(());
     }
     cfg.validate()?;
+    match cfg.model.family.as_str() {
+        "geact" => run_family::<GeActFamily>(args, cfg),
+        _ => run_family::<FastWamFamily>(args, cfg),
+    }
+}
+
+fn run_family<F: TrainFamily>(args: FinetuneArgs, mut cfg: FinetuneConfig) -> anyhow::Result<()>
+where
+    <F::Model as WorldActionModel>::Batch: Send + 'static,
+{
     let mtext = std::fs::read_to_string(&cfg.model.config)
         .with_context(|| format!("model.config {}", cfg.model.config.display()))?;
-    let mcfg = FastWamConfig::from_yaml_str(&mtext)
+    let mcfg = F::read_config(&mtext)
         .with_context(|| format!("model.config {}", cfg.model.config.display()))?;
     // Δ, T_f and the horizon against the model's frame layout, before the device or any data
-    let mfacts = mcfg.facts(cfg.data.action_video_freq_ratio);
+    let mfacts = F::facts(&mcfg, &cfg);
     cfg.validate_model(&mfacts)?;
+    F::validate(&mcfg, &cfg)?;
     let progress = args.progress;
     let device = match &args.device {
         Some(d) => parse_device_from(d, "--device")?,
@@ -131,7 +144,6 @@ fn run_inner(args: FinetuneArgs) -> anyhow::Result<()> {
     };
     let facts = DataFacts::gather(&ds, targets.as_ref(), mfacts)?;
     cfg.validate_against(&facts)?;
-    cfg.validate_image_size(mcfg.pixel_multiple())?;
     // the base checkpoint's own normalisation, checked before anything heavy is loaded
     let given_stats = match &cfg.data.stats {
         Some(p) => {
@@ -142,7 +154,7 @@ fn run_inner(args: FinetuneArgs) -> anyhow::Result<()> {
                     .find(|(k, _)| k == key)
                     .map_or(0, |c| c.1)
             };
-            Some(crate::wam::fastwam::stats::read_dataset_stats(
+            Some(F::read_stats(
                 p,
                 width(&cfg.data.action_key),
                 width(&cfg.data.state_key),
@@ -210,14 +222,9 @@ fn run_inner(args: FinetuneArgs) -> anyhow::Result<()> {
             return Ok(());
         }
     }
-    let model = match &cfg.model.checkpoint {
-        Some(p) => FastWam::load(&mcfg, &checkpoint_file(p)?, &device, dtype)
-            .with_context(|| format!("model.checkpoint {}", p.display()))?,
-        None => FastWam::random(&mcfg, cfg.model.init_seed, &device, dtype)?,
-    };
-    let (vae_path, vae_cfg) = vae_of(&cfg)?;
-    let vae = load_vae(&vae_path, &vae_cfg, &device)
-        .with_context(|| format!("model.vae {}", vae_path.display()))?;
+    let model = F::load(&mcfg, &cfg, &device, dtype)?;
+    let vae = F::vae(&cfg)?;
+    let batcher = F::batcher(&mcfg, &cfg, &vae, &device)?;
     let params = (cfg.robust.num_queries() > 0)
         .then(|| {
             RobustParams::init(
@@ -255,15 +262,14 @@ fn run_inner(args: FinetuneArgs) -> anyhow::Result<()> {
     }
     let spec = SourceSpec {
         batch_size: cfg.train.batch_size,
-        horizon: model.action_horizon(),
-        ratio: cfg.data.action_video_freq_ratio,
         video_cameras: cfg.data.video_cameras.clone(),
         image_size: cfg.data.image_size,
         action_key: cfg.data.action_key.clone(),
         state_key: cfg.data.state_key.clone(),
-        text: text_spec(&cfg, mcfg.video_dit_config.text_dim)?,
+        text: text_spec(&cfg, F::text_dim(&mcfg))?,
         delta_action_dims: cfg.data.delta_action_dims.clone(),
         seed: cfg.train.seed,
+        normalization: F::normalization(),
     };
     let text = spec.text.clone();
     let split = cfg
@@ -283,15 +289,15 @@ fn run_inner(args: FinetuneArgs) -> anyhow::Result<()> {
             s.eval_episodes
         );
     }
-    let mut inner = LeRobotSource::with_split(
+    let windows = LeRobotWindows::with_split(
         ds,
         targets,
         cfg.robust.clone(),
-        vae,
         spec,
         device,
         split.as_ref(),
     )?;
+    let mut inner: LeRobotSource<F::Model, F::Batcher> = LeRobotSource::new(windows, batcher);
     if let Some((a, s)) = given_stats {
         crate::say!(
             "normalisation statistics from {} (data.stats)",
@@ -300,13 +306,13 @@ fn run_inner(args: FinetuneArgs) -> anyhow::Result<()> {
                 .as_ref()
                 .map_or(String::new(), |p| p.display().to_string())
         );
-        inner.set_stats(a, s)?;
+        inner.data.set_stats(a, s)?;
     }
     if cfg.robust.num_queries() > 0 && facts.target_stride > 1 {
         crate::say!(
             "targets stored every {s} frames (extract-targets --frame-stride {s}): windows start \
              at stored frames only, {} windows per epoch (--frame-stride 1 gives every frame)",
-            inner.num_windows(),
+            inner.data.num_windows(),
             s = facts.target_stride
         );
     }
@@ -314,14 +320,13 @@ fn run_inner(args: FinetuneArgs) -> anyhow::Result<()> {
     let pspec = policy_spec(
         &cfg,
         text,
-        inner.action_stats().clone(),
-        inner.state_stats().clone(),
-        vae_path,
-        vae_cfg,
+        inner.data.action_stats().clone(),
+        inner.data.state_stats().clone(),
+        &vae,
     );
     let pspec = crate::policy::PolicySpec { split, ..pspec };
     let eval = (cfg.train.eval_every > 0)
-        .then(|| eval_hook(&mut inner, cfg.train.eval_samples, cfg.train.seed, &model))
+        .then(|| eval_hook(&mut inner, cfg.train.eval_samples, cfg.train.seed))
         .transpose()?;
     // written once everything is checked: a refused start changes none of them
     // with absolute paths: the run's config.yaml is read from other directories (export,
@@ -373,25 +378,6 @@ pub fn absolute(path: &Path) -> PathBuf {
     })
 }
 
-/// The file names a `model.checkpoint` repo id without `:file` is searched for.
-pub const CHECKPOINT_FILE_NAMES: &[&str] = &[
-    "model.safetensors",
-    "fastwam.pt",
-    "model.pt",
-    "pytorch_model.bin",
-];
-
-/// The local file of `model.checkpoint`: a file as given, or a Hugging Face id
-/// `org/name[@rev]` (the first of [`CHECKPOINT_FILE_NAMES`]) / `org/name[@rev]:file`.
-pub fn checkpoint_file(p: &Path) -> anyhow::Result<PathBuf> {
-    Ok(crate::hub::resolve_weights_file(
-        "model.checkpoint",
-        &p.to_string_lossy(),
-        CHECKPOINT_FILE_NAMES,
-        &crate::hub::HubOptions::from_env(),
-    )?)
-}
-
 /// Whether a config value names a hub id rather than a local path (it does not exist and has
 /// the shape `org/name[@rev][:file]`).
 pub fn is_hub_id(p: &Path) -> bool {
@@ -417,40 +403,90 @@ pub fn absolute_paths(cfg: &FinetuneConfig) -> FinetuneConfig {
     c.model.vae = c.model.vae.as_deref().map(absolute_or_id);
     c.data.dataset = absolute_or_id(&c.data.dataset);
     c.data.targets = absolute(&c.data.targets);
-    if let TextSource::Umt5Cache { dir, .. } = &mut c.data.text {
+    if let TextSource::Umt5Cache { dir, .. } | TextSource::T5Cache { dir, .. } = &mut c.data.text {
         *dir = absolute(dir);
     }
     c.train.output_dir = absolute(&c.train.output_dir);
     c
 }
 
-/// The run's VAE weights (absolute, or resolved from a hub id) and architecture.
-pub fn vae_of(cfg: &FinetuneConfig) -> anyhow::Result<(PathBuf, VaeConfig)> {
-    let p = cfg
-        .model
-        .vae
-        .as_ref()
-        .context("model.vae: the VAE weights are needed to encode frames")?;
-    if is_hub_id(p) {
-        let f = crate::hub::resolve_weights_file(
-            "model.vae",
-            &p.to_string_lossy(),
-            crate::policy::VAE_FILE_NAMES,
-            &crate::hub::HubOptions::from_env(),
-        )?;
-        let c = cfg
-            .model
-            .vae_config
-            .clone()
-            .context("model.vae_config: the VAE architecture is needed")?;
-        return Ok((f, c));
+/// The facts of the run's model config (`path`, the run's `model.config` or a policy's
+/// `model_config.yaml`), read by the run's family.
+pub fn model_facts(cfg: &FinetuneConfig, path: &Path) -> anyhow::Result<crate::wam::ModelFacts> {
+    fn facts<F: TrainFamily>(
+        cfg: &FinetuneConfig,
+        path: &Path,
+    ) -> anyhow::Result<crate::wam::ModelFacts> {
+        let text = std::fs::read_to_string(path)
+            .with_context(|| format!("model config {}", path.display()))?;
+        let m =
+            F::read_config(&text).with_context(|| format!("model config {}", path.display()))?;
+        Ok(F::facts(&m, cfg))
     }
-    let c = cfg
-        .model
-        .vae_config
-        .clone()
-        .context("model.vae_config: the VAE architecture is needed")?;
-    Ok((absolute(p), c))
+    match cfg.model.family.as_str() {
+        "geact" => facts::<GeActFamily>(cfg, path),
+        _ => facts::<FastWamFamily>(cfg, path),
+    }
+}
+
+/// A finetune config's base model (its checkpoint or the seeded random init, f32) with its VAE
+/// as a policy model, and the family's normalisation and text width.
+pub fn base_policy_model(
+    cfg: &FinetuneConfig,
+    device: &candle_core::Device,
+) -> anyhow::Result<(
+    Box<dyn crate::policy::PolicyModel>,
+    crate::policy::Normalization,
+    usize,
+)> {
+    fn base<F: TrainFamily>(
+        cfg: &FinetuneConfig,
+        device: &candle_core::Device,
+    ) -> anyhow::Result<(
+        Box<dyn crate::policy::PolicyModel>,
+        crate::policy::Normalization,
+        usize,
+    )> {
+        let text = std::fs::read_to_string(&cfg.model.config)
+            .with_context(|| format!("model.config {}", cfg.model.config.display()))?;
+        let m = F::read_config(&text)
+            .with_context(|| format!("model.config {}", cfg.model.config.display()))?;
+        F::validate(&m, cfg)?;
+        let dim = F::text_dim(&m);
+        let model = F::load(&m, cfg, device, DType::F32)?;
+        let vae = F::vae(cfg)?;
+        Ok((
+            F::into_policy(model, &vae, device)?,
+            F::normalization(),
+            dim,
+        ))
+    }
+    match cfg.model.family.as_str() {
+        "geact" => base::<GeActFamily>(cfg, device),
+        _ => base::<FastWamFamily>(cfg, device),
+    }
+}
+
+/// `data.stats` read by the run's family (its own statistics file format).
+pub fn read_stats_of(
+    cfg: &FinetuneConfig,
+    path: &Path,
+    action_dim: usize,
+    state_dim: usize,
+) -> anyhow::Result<(crate::policy::MinMax, crate::policy::MinMax)> {
+    match cfg.model.family.as_str() {
+        "geact" => GeActFamily::read_stats(path, action_dim, state_dim),
+        _ => FastWamFamily::read_stats(path, action_dim, state_dim),
+    }
+}
+
+/// The run's VAE (absolute, or resolved from a hub id) and architecture, as its family reads
+/// `model.vae` and `model.vae_config`.
+pub fn vae_of(cfg: &FinetuneConfig) -> anyhow::Result<VaeRef> {
+    match cfg.model.family.as_str() {
+        "geact" => GeActFamily::vae(cfg),
+        _ => FastWamFamily::vae(cfg),
+    }
 }
 
 /// The run's text source as a [`TextSpec`] (`text_dim` = the model's text width).
@@ -465,6 +501,11 @@ pub fn text_spec(cfg: &FinetuneConfig, text_dim: usize) -> anyhow::Result<TextSp
             context_len: cfg.data.text_len,
             enc_id: enc_id.clone(),
         },
+        TextSource::T5Cache { dir, enc_id } => TextSpec::T5Cache {
+            dir: absolute(dir),
+            context_len: cfg.data.text_len,
+            enc_id: enc_id.clone(),
+        },
     })
 }
 
@@ -472,32 +513,28 @@ pub fn text_spec(cfg: &FinetuneConfig, text_dim: usize) -> anyhow::Result<TextSp
 /// queries, seeded noise) for `n` fixed windows spread over the dataset, against the dataset's
 /// actions, in the normalised action space, padded steps excluded: `eval_action_mse` over the
 /// chunk and `eval_action_mse_first` of its first action. The windows' inputs are prepared once.
-fn eval_hook<'a>(
-    src: &mut LeRobotSource,
+fn eval_hook<'a, M: WorldActionModel, B: WindowBatcher<M>>(
+    src: &mut LeRobotSource<M, B>,
     n: usize,
     seed: u64,
-    model: &FastWam,
-) -> anyhow::Result<crate::train::trainer::EvalFn<'a, FastWam>> {
-    use candle_core::{DType, Tensor};
-    let windows = src.spread_windows(n);
+) -> anyhow::Result<crate::train::trainer::EvalFn<'a, M>>
+where
+    M::Observation: 'a,
+{
+    let windows = src.data.spread_windows(n);
     let (batch, _) = src.batch_of(&windows)?;
-    let obs = crate::wam::fastwam::FastWamObservation {
-        first_frame_latents: batch.clean_latents.narrow(2, 0, 1)?, // [B, z, 1, h, w]
-        context: batch.context.clone(),
-        context_mask: batch.context_mask.clone(),
-        proprio: batch.proprio.narrow(1, 0, 1)?.squeeze(1)?, // [B, P]
-    };
-    let (b, l, a) = batch.action.dims3()?;
-    let noise = crate::policy::seeded_noise(seed ^ 0x0e7a_1000, (b, l, a), model.device())?;
-    let valid = match &batch.action_is_pad {
-        Some(p) => (1.0 - p.to_dtype(DType::F32)?)?,
-        None => Tensor::ones((b, l), DType::F32, model.device())?,
-    }; // [B, L]
-    let gt = batch.action.clone();
-    let steps = model.config().num_inference_steps;
-    Ok(Box::new(move |m: &FastWam, extra| {
-        let x = m.sample_actions(&obs, &noise, steps, extra)?; // [B, L, a]
-        let se = (x - &gt)?.sqr()?.sum(2)?; // [B, L]
+    let e = src.batcher.eval_inputs(&batch)?;
+    let (b, l, a) = e.target.dims3()?;
+    let noise =
+        crate::policy::seeded_noise(seed ^ 0x0e7a_1000, (b, l, e.output_dim), e.target.device())?;
+    let (obs, gt, valid, steps) = (e.obs, e.target, e.valid, e.steps);
+    Ok(Box::new(move |m: &M, extra| {
+        let x = m
+            .sample_actions(&obs, &noise, steps, extra)?
+            .narrow(2, 0, a)?; // [B, L, a]
+        let se = (x.to_dtype(candle_core::DType::F32)? - &gt)?
+            .sqr()?
+            .sum(2)?; // [B, L]
         let n_valid = valid.sum_all()?.to_scalar::<f32>()?.max(1.0) as f64;
         let mse = se.mul(&valid)?.sum_all()?.to_scalar::<f32>()? as f64 / (n_valid * a as f64);
         let first = se.narrow(1, 0, 1)?.mean_all()?.to_scalar::<f32>()? as f64 / a as f64;
@@ -515,8 +552,7 @@ pub fn policy_spec(
     text: TextSpec,
     action_stats: crate::policy::MinMax,
     state_stats: crate::policy::MinMax,
-    vae: PathBuf,
-    vae_config: VaeConfig,
+    vae: &VaeRef,
 ) -> PolicySpec {
     PolicySpec {
         family: cfg.model.family.clone(),
@@ -530,9 +566,9 @@ pub fn policy_spec(
         // a hub id stays an id (portable); a local file is absolute (export copies it)
         vae: match &cfg.model.vae {
             Some(v) if is_hub_id(v) => v.clone(),
-            _ => vae,
+            _ => vae.path.clone(),
         },
-        vae_config,
+        vae_config: vae.config.clone(),
         dataset: absolute_or_id(&cfg.data.dataset),
         split: None,
     }

@@ -12,11 +12,10 @@ use clap::Args;
 
 use super::PolicyLocation;
 use crate::data::LeRobotDataset;
-use crate::policy::{read_model_config, Policy, PolicyInput, PolicyOptions, PolicyOutput};
+use crate::policy::{Policy, PolicyInput, PolicyOptions, PolicyOutput};
 use crate::train::config::FinetuneConfig;
 use crate::train::data::MinMax;
 use crate::util::parse_device;
-use crate::wam::fastwam::FastWam;
 
 /// Where a policy comes from and how it samples: the flags `predict` and `serve` share.
 #[derive(Debug, Args)]
@@ -192,7 +191,7 @@ pub struct PredictArgs {
 }
 
 /// Policy for a finetune config's base model: the config's checkpoint (or random init), its
-/// VAE and text source, and min/max statistics over its dataset.
+/// VAE and text source, and the family's statistics (min/max or q01/q99) over its dataset.
 pub fn policy_from_config(
     path: &Path,
     device: &candle_core::Device,
@@ -200,7 +199,7 @@ pub fn policy_from_config(
 ) -> anyhow::Result<Policy> {
     let cfg = FinetuneConfig::load(path, &[])?;
     cfg.validate()?;
-    let mcfg = read_model_config(&cfg.model.config)?;
+    let (model, norm, text_dim) = super::finetune::base_policy_model(&cfg, device)?;
     let (ds, _) = super::open_dataset("data.dataset", &cfg.data.dataset, None)?;
     let stats = |key: &str| -> anyhow::Result<MinMax> {
         let (mut all, mut dim) = (vec![], 0);
@@ -210,38 +209,24 @@ pub fn policy_from_config(
             all.extend(v);
             dim = d;
         }
-        Ok(MinMax::of(&all, dim))
+        Ok(MinMax::for_normalization(&all, dim, norm))
     };
-    let (vae, vae_config) = super::finetune::vae_of(&cfg)?;
+    let vae = super::finetune::vae_of(&cfg)?;
     let (mut action_stats, mut state_stats) =
         (stats(&cfg.data.action_key)?, stats(&cfg.data.state_key)?);
     if let Some(p) = &cfg.data.stats {
-        // the base checkpoint's own normalisation (FastWAM's dataset_stats.json)
-        (action_stats, state_stats) = crate::wam::fastwam::stats::read_dataset_stats(
-            p,
-            action_stats.dim(),
-            state_stats.dim(),
-        )?;
+        // the base checkpoint's own normalisation (the family's statistics file)
+        (action_stats, state_stats) =
+            super::finetune::read_stats_of(&cfg, p, action_stats.dim(), state_stats.dim())?;
     }
     let spec = super::finetune::policy_spec(
         &cfg,
-        super::finetune::text_spec(&cfg, mcfg.video_dit_config.text_dim)?,
+        super::finetune::text_spec(&cfg, text_dim)?,
         action_stats,
         state_stats,
-        vae,
-        vae_config,
+        &vae,
     );
-    let model = match &cfg.model.checkpoint {
-        Some(p) => {
-            let f = super::finetune::checkpoint_file(p)?;
-            FastWam::load(&mcfg, &f, device, candle_core::DType::F32)
-                .with_context(|| format!("model.checkpoint {}", p.display()))?
-        }
-        None => FastWam::random(&mcfg, cfg.model.init_seed, device, candle_core::DType::F32)?,
-    };
-    Ok(Policy::assemble(
-        model, mcfg, None, spec, path, device, opts,
-    )?)
+    Ok(Policy::assemble(model, None, spec, path, device, opts)?)
 }
 
 /// One dataset frame as a policy sees it: the images of the policy's cameras, the raw proprio

@@ -272,21 +272,13 @@ impl<'a> Evaluator<'a> {
                 );
                 noise.push(seeded_noise(
                     window_noise_seed(self.seed, e, t),
-                    (1, l, a),
-                    self.policy.model().device(),
+                    (1, l, self.policy.output_dim()),
+                    self.policy.device(),
                 )?);
             }
-            let cat = |f: &dyn Fn(&crate::wam::fastwam::FastWamObservation) -> &Tensor| {
-                Tensor::cat(&obs.iter().map(f).collect::<Vec<_>>(), 0)
-            };
-            let batch = crate::wam::fastwam::FastWamObservation {
-                first_frame_latents: cat(&|o| &o.first_frame_latents)?, // [B, z, 1, h, w]
-                context: cat(&|o| &o.context)?,                         // [B, L', D]
-                context_mask: cat(&|o| &o.context_mask)?,               // [B, L']
-                proprio: cat(&|o| &o.proprio)?,                         // [B, P]
-            };
-            let noise = Tensor::cat(&noise, 0)?; // [B, L, a]
-            let x = self.policy.sample(&batch, &noise)?; // [B, L, a]
+            let noise = Tensor::cat(&noise, 0)?; // [B, L, o]
+                                                 // the executed action channels (GE-Act's rows also hold the future state)
+            let x = self.policy.sample(&obs, &noise)?.narrow(2, 0, a)?; // [B, L, a]
             let x: Vec<f32> = x
                 .to_dtype(candle_core::DType::F32)?
                 .flatten_all()?

@@ -29,8 +29,7 @@ use serde::{Deserialize, Serialize};
 use crate::robust::KEY_QUERIES;
 use crate::wam::fastwam::config::FastWamConfig;
 use crate::wam::fastwam::vae::{VaeConfig, WanVaeEncoder};
-use crate::wam::fastwam::{FastWam, FastWamObservation};
-use crate::wam::{ExtraActionTokens, WorldActionModel};
+use crate::wam::ExtraActionTokens;
 
 pub use text::{TextContext, TextSpec};
 
@@ -87,18 +86,48 @@ fn file_err(path: &Path, msg: impl std::fmt::Display) -> PolicyError {
     }
 }
 
-/// Min/max normalisation statistics of one column (FastWAM's `SingleFieldLinearNormalizer`,
-/// mode min/max, dataset-wide statistics).
+/// Normalisation statistics of one column: min/max over the training dataset (FastWAM's
+/// `SingleFieldLinearNormalizer`, mode min/max), plus the 1st and 99th percentiles when the
+/// family normalises by quantiles (GE-Act's `(x − q01)/(q99 − q01 + 1e−6)·2 − 1`). Which map
+/// applies follows from the fields: `q01`/`q99` present → quantiles, otherwise min/max.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct MinMax {
     /// Per-dimension minimum.
     pub min: Vec<f32>,
     /// Per-dimension maximum.
     pub max: Vec<f32>,
+    /// Per-dimension 1st percentile (quantile normalisation only).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub q01: Option<Vec<f32>>,
+    /// Per-dimension 99th percentile (quantile normalisation only).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub q99: Option<Vec<f32>>,
+}
+
+/// How a family normalises its action and proprio columns.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Normalization {
+    /// `clamp((x − min)·2/(max − min) − 1, −5, 5)` (FastWAM).
+    MinMax,
+    /// `(x − q01)/(q99 − q01 + 1e−6)·2 − 1`, not clamped (GE-Act).
+    Quantile,
+}
+
+/// The `q`-quantile of sorted values, linearly interpolated between the two nearest ranks
+/// (numpy's default `linear` method).
+fn quantile_sorted(v: &[f32], q: f64) -> f32 {
+    if v.is_empty() {
+        return 0.0;
+    }
+    let pos = q * (v.len() - 1) as f64;
+    let lo = pos.floor() as usize;
+    let hi = pos.ceil() as usize;
+    let f = pos - lo as f64;
+    (f64::from(v[lo]) * (1.0 - f) + f64::from(v[hi]) * f) as f32
 }
 
 impl MinMax {
-    /// Statistics over every row of `values` (`[rows, dim]` row-major).
+    /// Min/max statistics over every row of `values` (`[rows, dim]` row-major).
     pub fn of(values: &[f32], dim: usize) -> Self {
         let mut min = vec![f32::INFINITY; dim];
         let mut max = vec![f32::NEG_INFINITY; dim];
@@ -108,7 +137,45 @@ impl MinMax {
                 max[i] = max[i].max(x);
             }
         }
-        Self { min, max }
+        Self {
+            min,
+            max,
+            q01: None,
+            q99: None,
+        }
+    }
+
+    /// Min/max and q01/q99 statistics over every row of `values` (`[rows, dim]` row-major);
+    /// the quantiles interpolate linearly between ranks (numpy's default).
+    pub fn quantiles_of(values: &[f32], dim: usize) -> Self {
+        let mut s = Self::of(values, dim);
+        let (mut q01, mut q99) = (vec![0.0; dim], vec![0.0; dim]);
+        for d in 0..dim {
+            let mut col: Vec<f32> = values.iter().skip(d).step_by(dim.max(1)).copied().collect();
+            col.sort_by(f32::total_cmp);
+            q01[d] = quantile_sorted(&col, 0.01);
+            q99[d] = quantile_sorted(&col, 0.99);
+        }
+        s.q01 = Some(q01);
+        s.q99 = Some(q99);
+        s
+    }
+
+    /// Statistics of `values` for a family's normalisation.
+    pub fn for_normalization(values: &[f32], dim: usize, n: Normalization) -> Self {
+        match n {
+            Normalization::MinMax => Self::of(values, dim),
+            Normalization::Quantile => Self::quantiles_of(values, dim),
+        }
+    }
+
+    /// Which map [`Self::normalize`] applies.
+    pub fn normalization(&self) -> Normalization {
+        if self.q01.is_some() && self.q99.is_some() {
+            Normalization::Quantile
+        } else {
+            Normalization::MinMax
+        }
     }
 
     /// Number of dimensions.
@@ -116,8 +183,12 @@ impl MinMax {
         self.min.len()
     }
 
-    /// `clamp((x − min)·2/(max − min) − 1, −5, 5)`, or `x − min` where `max − min < 1e−4`.
+    /// Quantiles: `(x − q01)/(q99 − q01 + 1e−6)·2 − 1`. Min/max: `clamp((x − min)·2/(max −
+    /// min) − 1, −5, 5)`, or `x − min` where `max − min < 1e−4`.
     pub fn normalize(&self, x: f32, i: usize) -> f32 {
+        if let (Some(lo), Some(hi)) = (&self.q01, &self.q99) {
+            return (x - lo[i]) / (hi[i] - lo[i] + 1e-6) * 2.0 - 1.0;
+        }
         let range = self.max[i] - self.min[i];
         if range < 1e-4 {
             x - self.min[i]
@@ -126,9 +197,13 @@ impl MinMax {
         }
     }
 
-    /// The inverse map (`(x_n − offset)/scale` of the reference): `(x_n + 1)·(max − min)/2 + min`,
-    /// or `x_n + min` where `max − min < 1e−4`.
+    /// The inverse map. Quantiles: `(y + 1)/2·(q99 − q01 + 1e−6) + q01`. Min/max (`(x_n −
+    /// offset)/scale` of the reference): `(x_n + 1)·(max − min)/2 + min`, or `x_n + min` where
+    /// `max − min < 1e−4`.
     pub fn denormalize(&self, x: f32, i: usize) -> f32 {
+        if let (Some(lo), Some(hi)) = (&self.q01, &self.q99) {
+            return (x + 1.0) / 2.0 * (hi[i] - lo[i] + 1e-6) + lo[i];
+        }
         let range = self.max[i] - self.min[i];
         if range < 1e-4 {
             x + self.min[i]
@@ -143,7 +218,7 @@ impl MinMax {
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct PolicySpec {
-    /// WAM family (`fastwam`).
+    /// WAM family (`fastwam`, `geact`).
     pub family: String,
     /// Cameras of the video stream, concatenated side by side in this order.
     pub video_cameras: Vec<String>,
@@ -163,8 +238,10 @@ pub struct PolicySpec {
     /// copy), an absolute path (a run's own `policy.json`), or a Hugging Face id
     /// `org/name[@rev][:file]`; `predict --vae` overrides.
     pub vae: PathBuf,
-    /// The VAE architecture.
-    pub vae_config: VaeConfig,
+    /// The VAE architecture, in the family's own form (FastWAM: the Wan2.2 VAE's `dim`,
+    /// `z_dim`, …; GE-Act: `null`, the VAE directory's `config.json` holds it).
+    #[serde(default)]
+    pub vae_config: serde_json::Value,
     /// The dataset the statistics come from (provenance): a Hugging Face dataset id, the
     /// absolute path in a run's own `policy.json`, or (an export of a local dataset) only the
     /// dataset directory's name.
@@ -224,7 +301,8 @@ pub const VAE_FILE_NAMES: &[&str] = &[
     "diffusion_pytorch_model.safetensors",
 ];
 
-/// Read a FastWAM model config (YAML).
+/// Read a FastWAM model config (YAML); other families read theirs through
+/// [`crate::wam::policy_model`].
 pub fn read_model_config(path: &Path) -> Result<FastWamConfig> {
     let text = std::fs::read_to_string(path).map_err(|e| file_err(path, e))?;
     serde_yaml::from_str(&text).map_err(|e| file_err(path, e))
@@ -304,9 +382,7 @@ pub fn frames_to_pixels(frames: &[Vec<RgbImage>], image_size: [usize; 2]) -> Vec
 pub fn seeded_noise(seed: u64, dims: (usize, usize, usize), device: &Device) -> Result<Tensor> {
     let mut rng = StdRng::seed_from_u64(seed);
     let n = dims.0 * dims.1 * dims.2;
-    let v: Vec<f32> = (0..n)
-        .map(|_| crate::wam::fastwam::normal(&mut rng))
-        .collect();
+    let v: Vec<f32> = (0..n).map(|_| crate::wam::normal(&mut rng)).collect();
     Ok(Tensor::from_vec(v, dims, device)?)
 }
 
@@ -336,12 +412,79 @@ pub struct PolicyOutput {
     pub action_dim: usize,
 }
 
-/// A loaded policy: the WAM, its queries, the VAE, the text source and the statistics.
+/// One observation turned into a family's model inputs by [`PolicyModel::prepare`]: tensors
+/// with a leading batch dimension, in an order only the family reads; [`PolicyModel::sample`]
+/// concatenates a batch of them along dimension 0.
+#[derive(Debug, Clone)]
+pub struct Prepared {
+    /// The family's input tensors, each `[1 or V, ...]` for one observation.
+    pub tensors: Vec<Tensor>,
+}
+
+/// A WAM family as a policy sees it: its geometry, how one observation becomes model inputs
+/// (the VAE included) and how a batch of them becomes normalised action rows. Each family
+/// implements it in `src/wam/<family>/policy.rs`; [`crate::wam::policy_model`] builds one from a
+/// policy directory's files.
+pub trait PolicyModel: Send + Sync {
+    /// Family name (`policy.json`'s `family`).
+    fn family(&self) -> &'static str;
+    /// Action steps L of a chunk.
+    fn horizon(&self) -> usize;
+    /// Channels of a sampled row (FastWAM: the action dims; GE-Act: actions + future state).
+    fn output_dim(&self) -> usize;
+    /// The dataset's action dims: the first channels of a row, what a robot executes.
+    fn action_dim(&self) -> usize;
+    /// Proprio width the model reads.
+    fn proprio_dim(&self) -> usize;
+    /// Action-stream width d (query tokens have this width).
+    fn action_width(&self) -> usize;
+    /// Text context width.
+    fn text_dim(&self) -> usize;
+    /// The sampler steps of the model config.
+    fn default_steps(&self) -> usize;
+    /// The device.
+    fn device(&self) -> &Device;
+    /// The compute dtype.
+    fn dtype(&self) -> DType;
+    /// One observation → model inputs: `images` one per camera in the policy's order (already
+    /// `image_size`), `state` the normalised proprio row, `context [Lt, D]` f32 with its mask
+    /// `[Lt]` u8, `seed` for any noise the inputs hold (GE-Act's future-frame latents).
+    fn prepare(
+        &self,
+        images: &[RgbImage],
+        image_size: [usize; 2],
+        state: &[f32],
+        context: &Tensor,
+        context_mask: &Tensor,
+        seed: u64,
+    ) -> Result<Prepared>;
+    /// Normalised action rows `[B, L, output_dim]` for prepared observations and `noise [B, L,
+    /// output_dim]`, with `steps` solver steps and the queries as extra tokens.
+    fn sample(
+        &self,
+        obs: &[Prepared],
+        noise: &Tensor,
+        steps: usize,
+        extra: Option<&ExtraActionTokens>,
+    ) -> Result<Tensor>;
+}
+
+/// Concatenate the prepared observations' tensors along dimension 0 (tensor `i` of each).
+pub fn cat_prepared(obs: &[Prepared]) -> Result<Vec<Tensor>> {
+    let n = obs.first().map_or(0, |o| o.tensors.len());
+    (0..n)
+        .map(|i| {
+            let parts: Vec<&Tensor> = obs.iter().map(|o| &o.tensors[i]).collect();
+            Ok(Tensor::cat(&parts, 0)?)
+        })
+        .collect()
+}
+
+/// A loaded policy: the family's model (with its VAE), its queries, the text source and the
+/// statistics.
 pub struct Policy {
-    model: FastWam,
-    model_config: FastWamConfig,
+    model: Box<dyn PolicyModel>,
     extra: Option<ExtraActionTokens>,
-    vae: WanVaeEncoder,
     text: TextContext,
     spec: PolicySpec,
     steps: usize,
@@ -412,6 +555,25 @@ pub fn weights_dtype<'a>(tensors: impl IntoIterator<Item = &'a Tensor>) -> DType
     }
 }
 
+/// The VAE a policy directory names (`opts.vae` first), resolved against `source`.
+pub fn vae_path(spec: &PolicySpec, source: &Path, opts: &PolicyOptions) -> Result<PathBuf> {
+    match &opts.vae {
+        Some(p) => Ok(p.clone()),
+        None => resolve_in(source, &spec.vae, "the VAE (policy.json `vae`)"),
+    }
+}
+
+/// `e` with the hint that the VAE is the one policy.json names.
+pub fn vae_hint(e: PolicyError) -> PolicyError {
+    match e {
+        PolicyError::File { path, msg } => PolicyError::File {
+            path,
+            msg: format!("{msg} (the VAE named in policy.json; pass --vae to use another)"),
+        },
+        o => o,
+    }
+}
+
 impl Policy {
     /// Load a policy directory written by `robust-wam export`, in the weights' dtype
     /// ([`weights_dtype`]: bf16 for an export of a bf16 run, f32 otherwise).
@@ -422,7 +584,6 @@ impl Policy {
     /// [`Policy::load`] with overrides.
     pub fn load_with(dir: &Path, device: &Device, opts: &PolicyOptions) -> Result<Self> {
         let spec = PolicySpec::read(&dir.join(POLICY_JSON))?;
-        let mcfg = read_model_config(&dir.join(MODEL_CONFIG))?;
         let wp = dir.join(MODEL_WEIGHTS);
         let mut tensors: HashMap<String, Tensor> =
             candle_core::safetensors::load(&wp, device).map_err(|e| file_err(&wp, e))?;
@@ -452,58 +613,45 @@ impl Policy {
             ));
         }
         let dtype = weights_dtype(tensors.values());
-        let model =
-            FastWam::from_tensors(&mcfg, tensors, &wp.display().to_string(), device, dtype)?;
+        let model = crate::wam::policy_model(
+            &spec,
+            &dir.join(MODEL_CONFIG),
+            tensors,
+            &wp,
+            &vae_path(&spec, dir, opts)?,
+            device,
+            dtype,
+        )?;
         let extra = match queries {
             Some(q) => {
-                let (k, d) = q.dims2()?;
-                if d != model.action_width() {
-                    return Err(file_err(
-                        &wp,
-                        format!(
-                            "{KEY_QUERIES} is [{k}, {d}] but the action stream is {} wide",
-                            model.action_width()
-                        ),
-                    ));
-                }
+                let k = q.dims2()?.0;
                 let positions = read_positions(&dir.join(ROBUST_JSON), k)?;
-                Some(ExtraActionTokens {
-                    tokens: q.to_dtype(model.dtype())?.unsqueeze(0)?, // [1, K, d]
-                    positions,
-                })
+                Some(queries_as_extra(&q, positions, model.as_ref(), &wp)?)
             }
             None => None,
         };
-        Self::assemble(model, mcfg, extra, spec, dir, device, opts)
+        Self::assemble(model, extra, spec, dir, device, opts)
     }
 
     /// A policy from parts already in memory (a training-time model and its queries).
     pub fn assemble(
-        model: FastWam,
-        model_config: FastWamConfig,
+        model: Box<dyn PolicyModel>,
         extra: Option<ExtraActionTokens>,
         spec: PolicySpec,
         source: &Path,
         device: &Device,
         opts: &PolicyOptions,
     ) -> Result<Self> {
-        if spec.family != "fastwam" {
+        if spec.family != model.family() {
             return Err(file_err(
                 &source.join(POLICY_JSON),
-                format!("family `{}`: only fastwam is supported", spec.family),
+                format!(
+                    "family `{}`, but the model is {}",
+                    spec.family,
+                    model.family()
+                ),
             ));
         }
-        let vae_path = match &opts.vae {
-            Some(p) => p.clone(),
-            None => resolve_in(source, &spec.vae, "the VAE (policy.json `vae`)")?,
-        };
-        let vae = load_vae(&vae_path, &spec.vae_config, device).map_err(|e| match e {
-            PolicyError::File { path, msg } => PolicyError::File {
-                path,
-                msg: format!("{msg} (the VAE named in policy.json; pass --vae to use another)"),
-            },
-            o => o,
-        })?;
         let text = match &opts.text_encoder {
             Some(p) => TextContext::encoder(
                 p,
@@ -513,7 +661,7 @@ impl Policy {
             )?,
             None => {
                 let mut t = spec.text.clone();
-                if let TextSpec::Umt5Cache { dir, .. } = &mut t {
+                if let TextSpec::Umt5Cache { dir, .. } | TextSpec::T5Cache { dir, .. } = &mut t {
                     if dir.is_relative() {
                         *dir = source.join(&*dir);
                     }
@@ -521,20 +669,20 @@ impl Policy {
                 TextContext::from_spec(&t, device)?
             }
         };
-        let dim = model_config.video_dit_config.text_dim;
+        let dim = model.text_dim();
         if text.dim() != Some(dim) && text.dim().is_some() {
             return Err(PolicyError::Input(format!(
                 "the text source gives {}-wide context, the model expects text_dim {dim}",
                 text.dim().unwrap_or(0)
             )));
         }
-        if spec.state_stats.dim() != model_config.proprio_dim {
+        if spec.state_stats.dim() != model.proprio_dim() {
             return Err(file_err(
                 &source.join(POLICY_JSON),
                 format!(
                     "state_stats has {} dims, the model's proprio_dim is {}",
                     spec.state_stats.dim(),
-                    model_config.proprio_dim
+                    model.proprio_dim()
                 ),
             ));
         }
@@ -548,12 +696,10 @@ impl Policy {
                 ),
             ));
         }
-        let steps = opts.steps.unwrap_or(model_config.num_inference_steps);
+        let steps = opts.steps.unwrap_or(model.default_steps());
         Ok(Self {
             model,
-            model_config,
             extra,
-            vae,
             text,
             spec,
             steps,
@@ -576,12 +722,17 @@ impl Policy {
 
     /// Action steps L.
     pub fn horizon(&self) -> usize {
-        self.model.action_horizon()
+        self.model.horizon()
     }
 
-    /// Action dimensions a.
+    /// Action dimensions a of the returned chunk (the dataset's action column).
     pub fn action_dim(&self) -> usize {
         self.model.action_dim()
+    }
+
+    /// Channels the model samples per row (≥ [`Self::action_dim`]; the noise has this width).
+    pub fn output_dim(&self) -> usize {
+        self.model.output_dim()
     }
 
     /// Number of query tokens (0 for a baseline / base model).
@@ -595,8 +746,8 @@ impl Policy {
     }
 
     /// The model.
-    pub fn model(&self) -> &FastWam {
-        &self.model
+    pub fn model(&self) -> &dyn PolicyModel {
+        self.model.as_ref()
     }
 
     /// The query tokens, if any.
@@ -607,6 +758,11 @@ impl Policy {
     /// Sampler steps.
     pub fn steps(&self) -> usize {
         self.steps
+    }
+
+    /// The device.
+    pub fn device(&self) -> &Device {
+        &self.device
     }
 
     /// Name the policy in logs and metadata (a repo id or a directory name, never a host path;
@@ -636,12 +792,10 @@ impl Policy {
         })
     }
 
-    /// The model inputs of one observation.
-    ///
-    /// # Shapes
-    /// → first-frame latents `[1, z, 1, H/16, W·C/16]`, context `[1, text_len, text_dim]`,
-    /// proprio `[1, P]`.
-    pub fn observation(&self, input: &PolicyInput) -> Result<FastWamObservation> {
+    /// The model inputs of one observation: every camera resized to `image_size`, the proprio
+    /// row normalised, the text context of the prompt, then the family's own preparation
+    /// (FastWAM: the cameras side by side through the VAE; GE-Act: one view per camera).
+    pub fn observation(&self, input: &PolicyInput) -> Result<Prepared> {
         let mut row = vec![];
         for cam in &self.spec.video_cameras {
             let img = input.images.get(cam).ok_or_else(|| {
@@ -651,7 +805,7 @@ impl Policy {
                     input.images.keys().collect::<Vec<_>>()
                 ))
             })?;
-            row.push(img.clone());
+            row.push(resize_to(img, self.spec.image_size));
         }
         if input.state.len() != self.state_dim() {
             return Err(PolicyError::Input(format!(
@@ -667,44 +821,32 @@ impl Policy {
                 input.state[i]
             )));
         }
-        let [h, w] = self.spec.image_size;
-        let c = row.len();
-        let pix = frames_to_pixels(&[row], self.spec.image_size);
-        let image = Tensor::from_vec(pix, (1, 3, 1, h, w * c), &self.device)?.squeeze(2)?; // [1, 3, H, W·C]
-        let first_frame_latents = self.vae.encode_image(&image)?; // [1, z, 1, h, w]
-        let context = self.text.context(&input.prompt)?.unsqueeze(0)?; // [1, L', D]
-        let l = context.dim(1)?;
-        let context_mask = Tensor::ones((1, l), DType::U8, &self.device)?;
         let p: Vec<f32> = input
             .state
             .iter()
             .enumerate()
             .map(|(i, &x)| self.spec.state_stats.normalize(x, i))
             .collect();
-        let proprio = Tensor::from_vec(p, (1, self.state_dim()), &self.device)?;
-        Ok(FastWamObservation {
-            first_frame_latents,
-            context,
-            context_mask,
-            proprio,
-        })
+        let (context, mask) = self.text.context_and_mask(&input.prompt)?;
+        self.model
+            .prepare(&row, self.spec.image_size, &p, &context, &mask, input.seed)
     }
 
-    /// Sample normalised actions `[1, L, a]` for model inputs and noise `[1, L, a]`.
-    pub fn sample(&self, obs: &FastWamObservation, noise: &Tensor) -> Result<Tensor> {
-        Ok(self
-            .model
-            .sample_actions(obs, noise, self.steps, self.extra.as_ref())?)
+    /// Sample normalised rows `[B, L, output_dim]` for prepared observations and noise
+    /// `[B, L, output_dim]`.
+    pub fn sample(&self, obs: &[Prepared], noise: &Tensor) -> Result<Tensor> {
+        self.model
+            .sample(obs, noise, self.steps, self.extra.as_ref())
     }
 
     /// Sample an action chunk for one observation: a pure function of the input (no state is
     /// kept between calls).
     pub fn infer(&self, input: &PolicyInput) -> Result<PolicyOutput> {
         let obs = self.observation(input)?;
-        let (l, a) = (self.horizon(), self.action_dim());
-        let noise = seeded_noise(input.seed, (1, l, a), &self.device)?;
-        let x = self.sample(&obs, &noise)?; // [1, L, a]
-        let norm: Vec<f32> = x.flatten_all()?.to_vec1()?;
+        let (l, a, o) = (self.horizon(), self.action_dim(), self.output_dim());
+        let noise = seeded_noise(input.seed, (1, l, o), &self.device)?;
+        let x = self.sample(&[obs], &noise)?.narrow(2, 0, a)?; // [1, L, a]
+        let norm: Vec<f32> = x.to_dtype(DType::F32)?.flatten_all()?.to_vec1()?;
         let bad = norm.iter().filter(|v| !v.is_finite()).count();
         if bad > 0 {
             return Err(PolicyError::NonFinite(format!(
@@ -725,10 +867,49 @@ impl Policy {
             action_dim: a,
         })
     }
+}
 
-    /// The model config.
-    pub fn model_config(&self) -> &FastWamConfig {
-        &self.model_config
+/// `q [K, d]` (the export's `robust_wam.queries`) as extra action tokens `[1, K, d]` in the
+/// model's dtype, after checking its width against the action stream.
+pub fn queries_as_extra(
+    q: &Tensor,
+    positions: Vec<Option<f64>>,
+    model: &dyn PolicyModel,
+    source: &Path,
+) -> Result<ExtraActionTokens> {
+    let (k, d) = q.dims2()?;
+    if d != model.action_width() {
+        return Err(file_err(
+            source,
+            format!(
+                "{KEY_QUERIES} is [{k}, {d}] but the action stream is {} wide",
+                model.action_width()
+            ),
+        ));
+    }
+    if positions.len() != k {
+        return Err(file_err(
+            source,
+            format!("{k} query tokens but {} positions", positions.len()),
+        ));
+    }
+    Ok(ExtraActionTokens {
+        tokens: q.to_dtype(model.dtype())?.unsqueeze(0)?, // [1, K, d]
+        positions,
+    })
+}
+
+/// `img` at `[h, w]` (bilinear `Triangle` filter when its size differs, as training resizes).
+pub fn resize_to(img: &RgbImage, [h, w]: [usize; 2]) -> RgbImage {
+    if img.width() as usize == w && img.height() as usize == h {
+        img.clone()
+    } else {
+        image::imageops::resize(
+            img,
+            w as u32,
+            h as u32,
+            image::imageops::FilterType::Triangle,
+        )
     }
 }
 

@@ -3,6 +3,8 @@
 //!   datasets without umT5 embeddings — named as such in every saved config;
 //! - `umt5_cache`: FastWAM's precomputed umT5 cache (`encode-text` or the reference's script),
 //!   padded rows zeroed;
+//! - `t5_cache`: GE-Act's T5-v1.1 states written by `encode-text --encoder t5` (padded rows kept,
+//!   as GE-Act computes them; the mask marks the real tokens);
 //! - an on-the-fly umT5 encoder (`predict --text-encoder`), FastWAM's `encode_prompt`.
 
 use std::collections::HashMap;
@@ -38,13 +40,25 @@ pub enum TextSpec {
         /// The encoder id in the file names (`wan22ti2v5b`).
         enc_id: String,
     },
+    /// GE-Act's T5 cache directory (`{sha256(caption)}.t5_len{L}.{enc_id}.safetensors`, format
+    /// `geact-t5-text-embedding`), keyed by the raw task string.
+    T5Cache {
+        /// The cache directory (absolute in a run's `policy.json`, relative in an export).
+        dir: PathBuf,
+        /// Rows (GE-Act: 128).
+        context_len: usize,
+        /// The encoder id in the file names (`ltxvideo`).
+        enc_id: String,
+    },
 }
 
 impl TextSpec {
     /// Rows of the context.
     pub fn context_len(&self) -> usize {
         match self {
-            Self::StandIn { context_len, .. } | Self::Umt5Cache { context_len, .. } => *context_len,
+            Self::StandIn { context_len, .. }
+            | Self::Umt5Cache { context_len, .. }
+            | Self::T5Cache { context_len, .. } => *context_len,
         }
     }
 }
@@ -74,6 +88,11 @@ enum Kind {
         len: usize,
         enc_id: String,
     },
+    T5Cache {
+        dir: PathBuf,
+        len: usize,
+        enc_id: String,
+    },
     Encoder(Box<FastWamTextEncoder>),
 }
 
@@ -81,7 +100,7 @@ enum Kind {
 pub struct TextContext {
     kind: Kind,
     device: Device,
-    memo: Mutex<HashMap<String, Tensor>>,
+    memo: Mutex<HashMap<String, (Tensor, Tensor)>>,
 }
 
 impl TextContext {
@@ -107,6 +126,26 @@ impl TextContext {
                     });
                 }
                 Kind::Cache {
+                    dir: dir.clone(),
+                    len: *context_len,
+                    enc_id: enc_id.clone(),
+                }
+            }
+            TextSpec::T5Cache {
+                dir,
+                context_len,
+                enc_id,
+            } => {
+                if !dir.is_dir() {
+                    return Err(TextError::NotFound {
+                        what: "the T5 text-embedding cache directory".into(),
+                        path: dir.clone(),
+                        hint: "run `robust-wam encode-text --encoder t5 --dataset DATASET \
+                               --text-encoder LTX-Video/text_encoder --out DIR`"
+                            .into(),
+                    });
+                }
+                Kind::T5Cache {
                     dir: dir.clone(),
                     len: *context_len,
                     enc_id: enc_id.clone(),
@@ -140,7 +179,7 @@ impl TextContext {
     pub fn dim(&self) -> Option<usize> {
         match &self.kind {
             Kind::StandIn { dim, .. } => Some(*dim),
-            Kind::Cache { .. } => None,
+            Kind::Cache { .. } | Kind::T5Cache { .. } => None,
             Kind::Encoder(e) => Some(e.encoder().config().dim),
         }
     }
@@ -154,6 +193,11 @@ impl TextContext {
             // directory and file names only: this goes into serve's metadata (no host paths)
             Kind::Cache { dir, len, enc_id } => format!(
                 "umt5_cache {} (len {len}, enc_id {enc_id})",
+                dir.file_name()
+                    .map_or_else(String::new, |n| n.to_string_lossy().into_owned())
+            ),
+            Kind::T5Cache { dir, len, enc_id } => format!(
+                "t5_cache {} (len {len}, enc_id {enc_id})",
                 dir.file_name()
                     .map_or_else(String::new, |n| n.to_string_lossy().into_owned())
             ),
@@ -172,20 +216,64 @@ impl TextContext {
     /// # Shapes
     /// → `[context_len, dim]`.
     pub fn context(&self, task: &str) -> Result<Tensor, TextError> {
+        Ok(self.context_and_mask(task)?.0)
+    }
+
+    /// The f32 context of `task` and its mask (1 = a real token): all ones for the stand-in
+    /// and the umT5 kinds (FastWAM zeroes the padded rows and attends to every row), the
+    /// tokenizer's mask for the T5 cache (GE-Act biases padded rows by −10000).
+    ///
+    /// # Shapes
+    /// → `[context_len, dim]` f32, `[context_len]` u8.
+    pub fn context_and_mask(&self, task: &str) -> Result<(Tensor, Tensor), TextError> {
         if let Some(t) = self.memo.lock().expect("text memo").get(task) {
             return Ok(t.clone());
         }
+        let ones = |n: usize| Tensor::ones(n, DType::U8, &self.device);
         let t = match &self.kind {
-            Kind::StandIn { len, dim } => {
-                Tensor::from_vec(text_stand_in(task, *len, *dim), (*len, *dim), &self.device)?
+            Kind::StandIn { len, dim } => (
+                Tensor::from_vec(text_stand_in(task, *len, *dim), (*len, *dim), &self.device)?,
+                ones(*len)?,
+            ),
+            Kind::Cache { dir, len, enc_id } => (
+                load_cached_context(dir, task, *len, enc_id, &self.device)?,
+                ones(*len)?,
+            ),
+            Kind::T5Cache { dir, len, enc_id } => {
+                let (_, st) = crate::text::cache_paths(dir, task, *len, enc_id);
+                if !st.is_file() {
+                    return Err(TextError::NotFound {
+                        what: format!("the T5 embedding of the task {task:?}"),
+                        path: st,
+                        hint: format!(
+                            "run `robust-wam encode-text --encoder t5 --prompt {task:?} \
+                             --text-encoder LTX-Video/text_encoder --out {}`",
+                            dir.display()
+                        ),
+                    });
+                }
+                let emb = crate::text::read_geact_cache(&st, &self.device)?;
+                let (l, _) = emb.context.dims2()?;
+                if l != *len {
+                    return Err(TextError::Cache {
+                        path: st,
+                        msg: format!("{l} rows, the run uses text_len {len}"),
+                    });
+                }
+                let m: Vec<u8> = emb.mask.iter().map(|&b| u8::from(b)).collect();
+                (
+                    emb.context.to_dtype(DType::F32)?,
+                    Tensor::from_vec(m, *len, &self.device)?,
+                )
             }
-            Kind::Cache { dir, len, enc_id } => {
-                load_cached_context(dir, task, *len, enc_id, &self.device)?
+            Kind::Encoder(e) => {
+                let c = e
+                    .encode_tasks(&[task.to_string()])?
+                    .squeeze(0)?
+                    .to_dtype(DType::F32)?;
+                let n = c.dim(0)?;
+                (c, ones(n)?)
             }
-            Kind::Encoder(e) => e
-                .encode_tasks(&[task.to_string()])?
-                .squeeze(0)?
-                .to_dtype(DType::F32)?,
         };
         self.memo
             .lock()

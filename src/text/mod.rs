@@ -57,6 +57,12 @@ pub use weights::{
     WeightFormat,
 };
 
+/// The encoder id of umT5 cache file names (the Wan2.2 / FastWAM cache).
+pub const UMT5_CACHE_ENC_ID: &str = FASTWAM_ENC_ID;
+
+/// The encoder id of T5-v1.1 cache file names (`encode-text --encoder t5`).
+pub const T5_CACHE_ENC_ID: &str = GEACT_ENC_ID;
+
 /// Errors of the text encoder, its tokenizer and its cache files.
 #[derive(Debug, thiserror::Error)]
 pub enum TextError {

@@ -1,5 +1,5 @@
 //! The finetune config (`configs/robust_*.yaml`): serde with `deny_unknown_fields` so a typo is
-//! an error, defaults for the FastWAM recipe, `--set key.path=value` overrides, and two
+//! an error, defaults for the first family's recipe, `--set key.path=value` overrides, and two
 //! validation steps before any heavy work: [`FinetuneConfig::validate`] (the config alone) and
 //! [`FinetuneConfig::validate_against`] (the dataset, the targets and the model's dims).
 
@@ -56,7 +56,7 @@ fn invalid(key: &str, msg: impl Into<String>) -> ConfigError {
 }
 
 fn d_family() -> String {
-    "fastwam".into()
+    crate::wam::DEFAULT_FAMILY.into()
 }
 fn d_dtype() -> String {
     "f32".into()
@@ -87,18 +87,21 @@ fn d_save() -> u64 {
 }
 
 fn d_enc_id() -> String {
-    crate::text::FASTWAM_ENC_ID.to_string()
+    crate::text::UMT5_CACHE_ENC_ID.to_string()
+}
+
+fn d_t5_enc_id() -> String {
+    crate::text::T5_CACHE_ENC_ID.to_string()
 }
 
 /// `model:` — the WAM and its weights.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct ModelSection {
-    /// The WAM family (`fastwam`).
+    /// The WAM family (one of [`crate::wam::FAMILIES`]).
     #[serde(default = "d_family")]
     pub family: String,
-    /// The family's model config (FastWAM: a JSON with `video_dit_config`, `action_dit_config`,
-    /// `proprio_dim`, …).
+    /// The family's model config (YAML, the family's own keys).
     pub config: PathBuf,
     /// Base checkpoint (`.pt` payload or safetensors); `null` = seeded random init (debug
     /// configs only).
@@ -107,13 +110,14 @@ pub struct ModelSection {
     /// Seed of the random init when `checkpoint` is null.
     #[serde(default)]
     pub init_seed: u64,
-    /// The video VAE weights (turns frames into latents).
+    /// The video VAE weights (turns frames into latents): a file or a directory, as the family
+    /// reads it.
     #[serde(default)]
     pub vae: Option<PathBuf>,
-    /// The VAE's architecture (Wan2.2 VAE: dim 160, z_dim 48, dim_mult [1, 2, 4, 4], 2 res
-    /// blocks, temporal downsampling [false, true, true]).
+    /// The VAE's architecture in the family's own keys, for VAE files that do not carry it
+    /// (`null` when the VAE directory has its own `config.json`).
     #[serde(default)]
-    pub vae_config: Option<crate::wam::fastwam::vae::VaeConfig>,
+    pub vae_config: Option<serde_yaml::Value>,
     /// Training dtype: `f32` or `bf16`.
     #[serde(default = "d_dtype")]
     pub dtype: String,
@@ -131,8 +135,16 @@ pub enum TextSource {
     Umt5Cache {
         /// The cache directory.
         dir: PathBuf,
-        /// The encoder id in the cache file names (FastWAM: `wan22ti2v5b`).
+        /// The encoder id in the cache file names (`wan22ti2v5b`).
         #[serde(default = "d_enc_id")]
+        enc_id: String,
+    },
+    /// T5-v1.1 states written by `encode-text --encoder t5` (padded rows kept, with the mask).
+    T5Cache {
+        /// The cache directory.
+        dir: PathBuf,
+        /// The encoder id in the cache file names (`ltxvideo`).
+        #[serde(default = "d_t5_enc_id")]
         enc_id: String,
     },
 }
@@ -155,15 +167,16 @@ pub struct DataSection {
     pub video_cameras: Vec<String>,
     /// `[height, width]` each camera is resized to.
     pub image_size: [usize; 2],
-    /// Actions per video frame (`action_video_freq_ratio`, FastWAM: 4).
+    /// Actions per video frame (`action_video_freq_ratio`, e.g. 4); a family whose model config
+    /// fixes the video stride checks it against its own.
     #[serde(default = "d_ratio")]
     pub action_video_freq_ratio: usize,
     /// The text context.
     pub text: TextSource,
-    /// Text tokens per sample (the reference's umT5 cache: 128).
+    /// Text tokens per sample (the references' caches: 128).
     #[serde(default = "d_text_len")]
     pub text_len: usize,
-    /// Action dimensions that are deltas (FastWAM LIBERO: the 6 eef-pose dims `[0, 1, 2, 3, 4,
+    /// Action dimensions that are deltas (LIBERO: the 6 eef-pose dims `[0, 1, 2, 3, 4,
     /// 5]`): zeroed on padded action steps before normalising (`delta_action_dim_mask`).
     #[serde(default)]
     pub delta_action_dims: Vec<usize>,
@@ -176,7 +189,7 @@ pub struct DataSection {
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub teacher_sha256: Option<String>,
     /// The normalisation statistics of the base checkpoint's own training (the family's stats
-    /// file, e.g. FastWAM's `dataset_stats.json`) instead of statistics computed from this
+    /// file, e.g. `dataset_stats.json`) instead of statistics computed from this
     /// dataset. `null`: computed from the dataset.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub stats: Option<PathBuf>,
@@ -541,7 +554,9 @@ impl FinetuneConfig {
         }
         join("data.dataset", &mut self.data.dataset, true);
         join("data.targets", &mut self.data.targets, false);
-        if let TextSource::Umt5Cache { dir, .. } = &mut self.data.text {
+        if let TextSource::Umt5Cache { dir, .. } | TextSource::T5Cache { dir, .. } =
+            &mut self.data.text
+        {
             join("data.text.dir", dir, false);
         }
         if let Some(s) = self.data.stats.as_mut() {
@@ -577,12 +592,13 @@ impl FinetuneConfig {
 
     /// Checks of the config alone.
     pub fn validate(&self) -> Result<(), ConfigError> {
-        if self.model.family != "fastwam" {
+        if !crate::wam::FAMILIES.contains(&self.model.family.as_str()) {
             return Err(invalid(
                 "model.family",
                 format!(
-                    "unknown family `{}`; known: [\"fastwam\"]",
-                    self.model.family
+                    "unknown family `{}`; known: {:?}",
+                    self.model.family,
+                    crate::wam::FAMILIES
                 ),
             ));
         }
@@ -851,12 +867,17 @@ impl FinetuneConfig {
 }
 
 impl FinetuneConfig {
-    /// `data.image_size` against the model's pixel multiple `m` (FastWAM: the VAE's ×16
-    /// spatial downsampling × the DiT's 2×2 patch = 32): the height and the width of the
-    /// cameras side by side (`W · C`) must be multiples of `m`.
-    pub fn validate_image_size(&self, m: usize) -> Result<(), ConfigError> {
+    /// `data.image_size` against the model's pixel multiple `m` (the VAE's spatial
+    /// downsampling × the DiT's patch, e.g. 16 × 2 = 32): the height and the width of the
+    /// frame the VAE sees must be multiples of `m` — the cameras side by side (`W · C`) when
+    /// `side_by_side`, each camera alone otherwise (one view per camera).
+    pub fn validate_image_size(&self, m: usize, side_by_side: bool) -> Result<(), ConfigError> {
         let [h, w] = self.data.image_size;
-        let c = self.data.video_cameras.len().max(1);
+        let c = if side_by_side {
+            self.data.video_cameras.len().max(1)
+        } else {
+            1
+        };
         let up = |x: usize, k: usize| x.div_ceil(k).max(1) * k;
         let wk = m / gcd(m, c); // W·C % m == 0 ⇔ W % (m / gcd(m, C)) == 0
         if !h.is_multiple_of(m) || !(w * c).is_multiple_of(m) {
@@ -864,8 +885,8 @@ impl FinetuneConfig {
                 "data.image_size",
                 format!(
                     "[{h}, {w}] with {c} camera(s) side by side gives {h} × {} pixels; the model \
-                     needs both sides to be multiples of {m} (the VAE's ×16 downsampling × the \
-                     DiT's 2×2 patch); set data.image_size: [{}, {}]",
+                     needs both sides to be multiples of {m} (the VAE's spatial downsampling × \
+                     the DiT's patch); set data.image_size: [{}, {}]",
                     w * c,
                     up(h, m),
                     up(w, wk)
@@ -1095,10 +1116,10 @@ mod tests {
 
     #[test]
     fn image_size_must_fit_the_vae_and_the_patch() {
-        tiny(&[]).unwrap().validate_image_size(32).unwrap(); // [64, 64] × 2 cameras
+        tiny(&[]).unwrap().validate_image_size(32, true).unwrap(); // [64, 64] × 2 cameras
         let e = tiny(&["data.image_size=[60, 64]"])
             .unwrap()
-            .validate_image_size(32)
+            .validate_image_size(32, true)
             .unwrap_err()
             .to_string();
         assert!(
@@ -1110,11 +1131,11 @@ mod tests {
         // the width counts side by side: 2 cameras × 48 = 96 = 3 × 32 is fine
         tiny(&["data.image_size=[64, 48]"])
             .unwrap()
-            .validate_image_size(32)
+            .validate_image_size(32, true)
             .unwrap();
         let e = tiny(&["data.image_size=[64, 40]"])
             .unwrap()
-            .validate_image_size(32)
+            .validate_image_size(32, true)
             .unwrap_err()
             .to_string();
         assert!(e.contains("64 × 80") && e.contains("[64, 48]"), "{e}");

@@ -1,25 +1,17 @@
-//! FastWAM training batches from a LeRobot dataset and a targets directory.
+//! Training batches from a LeRobot dataset and a targets directory, for any family.
 //!
 //! A sample is a window `(episode, t)`; every frame of every episode is a start. Micro-batch
 //! `i` takes the samples `i·B .. (i+1)·B` of an endless stream that visits all windows once per
 //! epoch, in an order shuffled by `StdRng(splitmix64(seed ⊕ epoch))` — a pure function of the
 //! position, so the data position saved in a checkpoint is just `i`.
 //!
-//! Per window (FastWAM's recipe, shared/fastwam/ARCHITECTURE.md §11):
-//! - pixel frames `t + r·n`, n = 0..L/r (r = `action_video_freq_ratio`), each index past the
-//!   episode's last frame clamped to it (the last frame replicated) and flagged in
-//!   `image_is_pad`; each camera resized to `image_size` (bilinear, `image::imageops` Triangle —
-//!   not antialiased like torchvision's Resize: exact only when no resize is needed), the cameras
-//!   concatenated side by side, mapped to [−1, 1] and VAE-encoded (posterior mean);
-//! - actions at `t .. t+L−1` and the proprio row at `t`, clamped and flagged the same way,
-//!   min/max-normalised with the dataset-wide statistics:
-//!   `clamp((x − min)·2/(max − min) − 1, −5, 5)`, or `x − min` where `max − min < 1e−4`;
-//!   before normalising, the `delta_action_dims` of padded action steps are set to 0 (the
-//!   reference's `delta_action_dim_mask`: a padded *delta* action means "do not move");
-//! - text: [`crate::policy::TextContext`] — FastWAM's umT5 cache (`kind: umt5_cache`) or a
-//!   deterministic stand-in per task string (`kind: stand_in`, NOT umT5);
-//! - targets: `z*_{j,c}` = the stored target of frame `min(t + offset_j, len − 1)` of camera c
-//!   (offset_j = j·Δ, or 0 for the current-frame ablation), the same clamp as the frames.
+//! [`LeRobotWindows`] holds what every family reads the same way: the windows (and a held-out
+//! split), the action/proprio columns with their dataset-wide statistics (min/max, or q01/q99
+//! for a family that normalises by quantiles), the text context of each task, and the targets:
+//! `z*_{j,c}` = the stored target of frame `min(t + offset_j, len − 1)` of camera c (offset_j
+//! = j·Δ, or 0 for the current-frame ablation). A family's [`WindowBatcher`] turns windows into
+//! its own batch (which frames, which action rows, the VAE), with an RNG that is a pure function
+//! of the micro-batch index for any random choice of its recipe (GE-Act's memory frames).
 //!
 //! Targets stored every `s`-th frame (`extract-targets --frame-stride s`, rows `0, s, 2s, …`):
 //! a run with queries then starts windows only at stored frames (`t = 0, s, 2s, …`; the config
@@ -29,8 +21,10 @@
 //! run then sees `≈ 1/s` of the windows per epoch; the baseline (no targets) sees them all.
 
 use std::collections::HashMap;
+use std::marker::PhantomData;
 
-use candle_core::{DType, Device, Tensor};
+use candle_core::{Device, Tensor};
+use image::RgbImage;
 use rand::rngs::StdRng;
 use rand::seq::SliceRandom;
 use rand::SeedableRng;
@@ -40,14 +34,14 @@ use super::trainer::{splitmix64, BatchSource};
 use super::TrainError;
 use crate::data::LeRobotDataset;
 pub use crate::policy::text::text_stand_in;
-pub use crate::policy::MinMax;
-use crate::policy::{frames_to_pixels, TextContext, TextSpec};
+pub use crate::policy::{MinMax, Normalization};
+use crate::policy::{TextContext, TextSpec};
 use crate::robust::RobustConfig;
 use crate::targets::{EpisodeTargets, Targets};
-use crate::wam::fastwam::vae::WanVaeEncoder;
-use crate::wam::fastwam::{FastWam, FastWamBatch};
+use crate::wam::WorldActionModel;
 
-fn data_err(e: impl std::fmt::Display) -> TrainError {
+/// A data error with its message.
+pub fn data_err(e: impl std::fmt::Display) -> TrainError {
     TrainError::Data(e.to_string())
 }
 
@@ -84,10 +78,6 @@ pub fn check_finite(
 pub struct SourceSpec {
     /// Samples per micro-batch.
     pub batch_size: usize,
-    /// Action horizon L.
-    pub horizon: usize,
-    /// Actions per video frame.
-    pub ratio: usize,
     /// Cameras of the video stream.
     pub video_cameras: Vec<String>,
     /// `[h, w]` per camera.
@@ -102,14 +92,15 @@ pub struct SourceSpec {
     pub delta_action_dims: Vec<usize>,
     /// The run's seed.
     pub seed: u64,
+    /// How the family normalises the columns (which statistics are computed).
+    pub normalization: Normalization,
 }
 
-/// Batches for FastWAM from a LeRobot dataset (+ targets when the run has queries).
-pub struct LeRobotSource {
+/// The family-free half of the data pipeline: windows, columns, statistics, text, targets.
+pub struct LeRobotWindows {
     ds: LeRobotDataset,
     targets: Option<Targets>,
     robust: RobustConfig,
-    vae: WanVaeEncoder,
     spec: SourceSpec,
     device: Device,
     windows: Vec<(usize, usize)>,
@@ -123,18 +114,17 @@ pub struct LeRobotSource {
     text: TextContext,
 }
 
-impl LeRobotSource {
+impl LeRobotWindows {
     /// Read the action/state columns of every episode (for the statistics) and list the
     /// windows.
     pub fn new(
         ds: LeRobotDataset,
         targets: Option<Targets>,
         robust: RobustConfig,
-        vae: WanVaeEncoder,
         spec: SourceSpec,
         device: Device,
     ) -> Result<Self, TrainError> {
-        Self::with_split(ds, targets, robust, vae, spec, device, None)
+        Self::with_split(ds, targets, robust, spec, device, None)
     }
 
     /// [`Self::new`] with a held-out split: training windows and the statistics come from
@@ -144,7 +134,6 @@ impl LeRobotSource {
         ds: LeRobotDataset,
         targets: Option<Targets>,
         robust: RobustConfig,
-        vae: WanVaeEncoder,
         spec: SourceSpec,
         device: Device,
         split: Option<&Split>,
@@ -195,12 +184,11 @@ impl LeRobotSource {
         let text = TextContext::from_spec(&spec.text, &device).map_err(data_err)?;
         Ok(Self {
             text,
-            action_stats: MinMax::of(&all_a, ad),
-            state_stats: MinMax::of(&all_s, sd),
+            action_stats: MinMax::for_normalization(&all_a, ad, spec.normalization),
+            state_stats: MinMax::for_normalization(&all_s, sd, spec.normalization),
             ds,
             targets,
             robust,
-            vae,
             spec,
             device,
             windows,
@@ -256,25 +244,91 @@ impl LeRobotSource {
         self.windows[order[pos]]
     }
 
-    fn pixels(&self, ep: usize, t: usize, len: usize) -> Result<(Tensor, Vec<u8>), TrainError> {
-        let n = self.spec.horizon / self.spec.ratio + 1;
-        let idx: Vec<usize> = (0..n).map(|i| t + i * self.spec.ratio).collect();
-        let pad: Vec<u8> = idx.iter().map(|&i| u8::from(i >= len)).collect();
-        let idx: Vec<usize> = idx.iter().map(|&i| i.min(len - 1)).collect();
-        let [h, w] = self.spec.image_size;
+    /// The dataset.
+    pub fn dataset(&self) -> &LeRobotDataset {
+        &self.ds
+    }
+
+    /// The spec.
+    pub fn spec(&self) -> &SourceSpec {
+        &self.spec
+    }
+
+    /// The device batches are made on.
+    pub fn device(&self) -> &Device {
+        &self.device
+    }
+
+    /// Frames of episode `ep`.
+    pub fn episode_len(&self, ep: usize) -> Result<usize, TrainError> {
+        Ok(self.ds.episode(ep).map_err(data_err)?.length)
+    }
+
+    /// The (first) task string of episode `ep`.
+    pub fn task(&self, ep: usize) -> Result<String, TrainError> {
+        Ok(self
+            .ds
+            .episode(ep)
+            .map_err(data_err)?
+            .tasks
+            .first()
+            .cloned()
+            .unwrap_or_default())
+    }
+
+    /// The images of frames `idx` (inside the episode) of every video camera, `[n][C]` in
+    /// `video_cameras` order, as decoded (not resized).
+    pub fn images(&self, ep: usize, idx: &[usize]) -> Result<Vec<Vec<RgbImage>>, TrainError> {
         let c = self.spec.video_cameras.len();
-        let mut frames = vec![Vec::with_capacity(c); n]; // [n][C]
+        let mut frames = vec![Vec::with_capacity(c); idx.len()]; // [n][C]
         for cam in &self.spec.video_cameras {
-            let imgs = self.ds.frames(ep, cam, &idx).map_err(data_err)?;
+            let imgs = self.ds.frames(ep, cam, idx).map_err(data_err)?;
             for (fi, img) in imgs.into_iter().enumerate() {
                 frames[fi].push(img);
             }
         }
-        let buf = frames_to_pixels(&frames, self.spec.image_size);
-        Ok((Tensor::from_vec(buf, (3, n, h, w * c), &self.device)?, pad))
+        Ok(frames)
     }
 
-    fn targets_of(&mut self, ep: usize, t: usize, len: usize) -> Result<Tensor, TrainError> {
+    /// Action dims.
+    pub fn action_dim(&self) -> usize {
+        self.action_dim
+    }
+
+    /// Proprio dims.
+    pub fn state_dim(&self) -> usize {
+        self.state_dim
+    }
+
+    /// The raw action row of frame `f` of episode `ep` (`f` inside the episode).
+    pub fn action_row(&self, ep: usize, f: usize) -> &[f32] {
+        let d = self.action_dim;
+        &self.columns[&ep].0[f * d..(f + 1) * d]
+    }
+
+    /// The raw proprio row of frame `f` of episode `ep`.
+    pub fn state_row(&self, ep: usize, f: usize) -> &[f32] {
+        let d = self.state_dim;
+        &self.columns[&ep].1[f * d..(f + 1) * d]
+    }
+
+    /// The text context `[Lt, D]` f32 and its mask `[Lt]` u8 of episode `ep`'s task.
+    pub fn context(&self, ep: usize) -> Result<(Tensor, Tensor), TrainError> {
+        let task = self.task(ep)?;
+        self.text
+            .context_and_mask(&task)
+            .map_err(|e| data_err(format!("episode {ep} (task {task:?}): {e}")))
+    }
+
+    /// The text context of any string (e.g. the empty caption of caption dropout).
+    pub fn context_of(&self, text: &str) -> Result<(Tensor, Tensor), TrainError> {
+        self.text
+            .context_and_mask(text)
+            .map_err(|e| data_err(format!("text {text:?}: {e}")))
+    }
+
+    /// The targets `[K, d_z]` of window `(ep, t)` (module docs).
+    pub fn targets_of(&mut self, ep: usize, t: usize, len: usize) -> Result<Tensor, TrainError> {
         let tg = self
             .targets
             .as_ref()
@@ -310,15 +364,7 @@ impl LeRobotSource {
     }
 }
 
-impl BatchSource<FastWam> for LeRobotSource {
-    fn get(&mut self, index: u64) -> Result<(FastWamBatch, Option<Tensor>), TrainError> {
-        let b = self.spec.batch_size as u64;
-        let windows: Vec<(usize, usize)> = (0..b).map(|s| self.window(index * b + s)).collect();
-        self.batch_of(&windows)
-    }
-}
-
-impl LeRobotSource {
+impl LeRobotWindows {
     /// `n` windows spread evenly over the held-out episodes when the run has a split, over
     /// the training windows otherwise (the fixed evaluation set), in order.
     pub fn spread_windows(&self, n: usize) -> Vec<(usize, usize)> {
@@ -341,70 +387,95 @@ impl LeRobotSource {
     pub fn heldout_windows(&self) -> &[(usize, usize)] {
         &self.heldout
     }
+}
+
+/// What the in-training evaluation needs from a batch: the sampler's inputs, the ground-truth
+/// action channels and which steps count.
+pub struct EvalInputs<M: WorldActionModel> {
+    /// The observation the sampler conditions on.
+    pub obs: M::Observation,
+    /// `[B, L, a]` the normalised ground-truth actions (the executed channels).
+    pub target: Tensor,
+    /// `[B, L]` f32, 1 where the step is inside the episode.
+    pub valid: Tensor,
+    /// Channels the sampler's noise has (≥ a).
+    pub output_dim: usize,
+    /// Sampler steps of the model config.
+    pub steps: usize,
+}
+
+/// A family's batch assembly: which frames, action rows and latents a window becomes.
+pub trait WindowBatcher<M: WorldActionModel> {
+    /// The batch of `windows` (`(episode, t)`). `rng` is seeded by the micro-batch index, for
+    /// the recipe's random choices.
+    fn batch(
+        &mut self,
+        data: &mut LeRobotWindows,
+        windows: &[(usize, usize)],
+        rng: &mut StdRng,
+    ) -> Result<M::Batch, TrainError>;
+    /// The evaluation inputs of a batch.
+    fn eval_inputs(&self, batch: &M::Batch) -> Result<EvalInputs<M>, TrainError>;
+}
+
+/// Batches for a family from a LeRobot dataset (+ targets when the run has queries).
+pub struct LeRobotSource<M, B> {
+    /// The family-free reader.
+    pub data: LeRobotWindows,
+    /// The family's batch assembly.
+    pub batcher: B,
+    _model: PhantomData<fn() -> M>,
+}
+
+impl<M: WorldActionModel, B: WindowBatcher<M>> LeRobotSource<M, B> {
+    /// A source from the reader and the family's batcher.
+    pub fn new(data: LeRobotWindows, batcher: B) -> Self {
+        Self {
+            data,
+            batcher,
+            _model: PhantomData,
+        }
+    }
 
     /// The batch (and targets `[B, K, d_z]` when the run has queries) of the given
-    /// `(episode, t)` windows.
+    /// `(episode, t)` windows, with the recipe's random choices drawn from `rng`.
+    pub fn batch_with(
+        &mut self,
+        windows: &[(usize, usize)],
+        rng: &mut StdRng,
+    ) -> Result<(M::Batch, Option<Tensor>), TrainError> {
+        let batch = self.batcher.batch(&mut self.data, windows, rng)?;
+        let targets = if self.data.robust.num_queries() > 0 {
+            let mut tgts = vec![];
+            for &(ep, t) in windows {
+                let len = self.data.episode_len(ep)?;
+                tgts.push(self.data.targets_of(ep, t, len)?);
+            }
+            Some(Tensor::stack(&tgts, 0)?) // [B, K, d_z]
+        } else {
+            None
+        };
+        Ok((batch, targets))
+    }
+
+    /// [`Self::batch_with`] with the RNG of a fixed evaluation set.
     pub fn batch_of(
         &mut self,
         windows: &[(usize, usize)],
-    ) -> Result<(FastWamBatch, Option<Tensor>), TrainError> {
-        let b = windows.len();
-        let l = self.spec.horizon;
-        let (mut videos, mut ipad, mut acts, mut apad, mut props, mut ctx, mut tgts) =
-            (vec![], vec![], vec![], vec![], vec![], vec![], vec![]);
-        for &(ep, t) in windows {
-            let info = self.ds.episode(ep).map_err(data_err)?.clone();
-            let len = info.length;
-            let (v, p) = self.pixels(ep, t, len)?;
-            videos.push(v);
-            ipad.extend(p);
-            let (a, st) = &self.columns[&ep];
-            for i in 0..l {
-                let f = (t + i).min(len - 1);
-                let padded = t + i >= len;
-                apad.push(u8::from(padded));
-                for d in 0..self.action_dim {
-                    let x = if padded && self.spec.delta_action_dims.contains(&d) {
-                        0.0
-                    } else {
-                        a[f * self.action_dim + d]
-                    };
-                    acts.push(self.action_stats.normalize(x, d));
-                }
-                for d in 0..self.state_dim {
-                    props.push(self.state_stats.normalize(st[f * self.state_dim + d], d));
-                }
-            }
-            let task = info.tasks.first().cloned().unwrap_or_default();
-            ctx.push(
-                self.text
-                    .context(&task)
-                    .map_err(|e| data_err(format!("episode {ep} (task {task:?}): {e}")))?,
-            );
-            if self.robust.num_queries() > 0 {
-                tgts.push(self.targets_of(ep, t, len)?);
-            }
-        }
-        let dev = &self.device;
-        let text_len = self.spec.text.context_len();
-        let video = Tensor::stack(&videos, 0)?; // [B, 3, T, H, W·C]
-        let latents = self.vae.encode(&video)?.latents; // [B, z, F, h, w]
-        let n_pix = l / self.spec.ratio + 1;
-        let batch = FastWamBatch {
-            clean_latents: latents,
-            action: Tensor::from_vec(acts, (b, l, self.action_dim), dev)?,
-            context: Tensor::stack(&ctx, 0)?, // [B, text_len, text_dim]
-            context_mask: Tensor::ones((b, text_len), DType::U8, dev)?,
-            proprio: Tensor::from_vec(props, (b, l, self.state_dim), dev)?,
-            image_is_pad: Some(Tensor::from_vec(ipad, (b, n_pix), dev)?),
-            action_is_pad: Some(Tensor::from_vec(apad, (b, l), dev)?),
-        };
-        let targets = if tgts.is_empty() {
-            None
-        } else {
-            Some(Tensor::stack(&tgts, 0)?) // [B, K, d_z]
-        };
-        Ok((batch, targets))
+    ) -> Result<(M::Batch, Option<Tensor>), TrainError> {
+        let mut rng = StdRng::seed_from_u64(splitmix64(self.data.spec.seed ^ 0xe7a1_5e7));
+        self.batch_with(windows, &mut rng)
+    }
+}
+
+impl<M: WorldActionModel, B: WindowBatcher<M>> BatchSource<M> for LeRobotSource<M, B> {
+    fn get(&mut self, index: u64) -> Result<(M::Batch, Option<Tensor>), TrainError> {
+        let b = self.data.spec.batch_size as u64;
+        let windows: Vec<(usize, usize)> =
+            (0..b).map(|s| self.data.window(index * b + s)).collect();
+        let mut rng =
+            StdRng::seed_from_u64(splitmix64(splitmix64(self.data.spec.seed ^ 0xda7a) ^ index));
+        self.batch_with(&windows, &mut rng)
     }
 }
 
@@ -433,16 +504,8 @@ mod tests {
             "robust_tiny.yaml",
         )
         .unwrap();
-        let vae = crate::policy::load_vae(
-            &root.join("tests/fixtures/fastwam/vae_encode.safetensors"),
-            cfg.model.vae_config.as_ref().unwrap(),
-            &Device::Cpu,
-        )
-        .unwrap();
         let spec = SourceSpec {
             batch_size: 2,
-            horizon: 8,
-            ratio: 1,
             video_cameras: cfg.data.video_cameras.clone(),
             image_size: [64, 64],
             action_key: "action".into(),
@@ -453,12 +516,12 @@ mod tests {
             },
             delta_action_dims: vec![],
             seed: 0,
+            normalization: Normalization::MinMax,
         };
-        let src = LeRobotSource::with_split(
+        let src = LeRobotWindows::with_split(
             ds,
             None,
             cfg.robust.clone(),
-            vae,
             spec,
             Device::Cpu,
             Some(&split),

@@ -4,6 +4,7 @@
 pub mod compat;
 pub mod config;
 pub mod data;
+pub mod family;
 pub mod optim;
 pub mod plot;
 pub mod prefetch;

@@ -1,6 +1,7 @@
 //! AdamW with savable state, the cosine learning-rate schedule with linear warm-up and a floor,
-//! and global gradient-norm clipping — FastWAM's recipe (`configs/train.yaml`: AdamW lr 1e-4,
-//! betas (0.9, 0.95), weight decay 1e-2, cosine with 5 % warm-up and a 1 % floor, clip 1.0).
+//! and global gradient-norm clipping. The defaults are the first family's recipe (AdamW lr
+//! 1e-4, betas (0.9, 0.95), weight decay 1e-2, cosine with 5 % warm-up and a 1 % floor, clip
+//! 1.0); a constant schedule after a fixed warm-up is `min_lr_ratio: 1.0` with `warmup_steps`.
 //!
 //! The update follows `torch.optim.AdamW` (single-tensor path, no amsgrad) operation by
 //! operation:
@@ -103,7 +104,7 @@ pub enum Offload {
     Host,
 }
 
-/// The optimiser section of a finetune config (FastWAM's recipe by default).
+/// The optimiser section of a finetune config (defaults: the first family's recipe).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct OptimConfig {
@@ -122,6 +123,10 @@ pub struct OptimConfig {
     /// Warm-up length as a fraction of the total steps.
     #[serde(default = "d_warmup")]
     pub warmup_ratio: f64,
+    /// Warm-up length in optimiser steps (overrides `warmup_ratio`; a recipe with a fixed
+    /// warm-up, e.g. 1000 steps of `constant_with_warmup`). `null`: `warmup_ratio`.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub warmup_steps: Option<u64>,
     /// Floor of the cosine as a fraction of `lr`.
     #[serde(default = "d_floor")]
     pub min_lr_ratio: f64,
@@ -141,6 +146,7 @@ impl Default for OptimConfig {
             eps: d_eps(),
             weight_decay: d_wd(),
             warmup_ratio: d_warmup(),
+            warmup_steps: None,
             min_lr_ratio: d_floor(),
             grad_clip: d_clip(),
             offload: Offload::None,
@@ -194,7 +200,7 @@ impl OptimConfig {
 
 /// Cosine schedule with linear warm-up and a floor.
 ///
-/// `warmup = round(warmup_ratio · total)`. The step with 0-indexed number `s` uses
+/// `warmup = warmup_steps`, or `round(warmup_ratio · total)`. The step with 0-indexed number `s` uses
 /// `lr · f(s)` with `f(s) = (s + 1) / warmup` for `s < warmup` (the first step already moves),
 /// then `f(s) = r + (1 − r) · ½(1 + cos(π · p))`, `p = (s − warmup) / max(1, total − warmup)`,
 /// clamped to `p ≤ 1`, `r = min_lr_ratio`.
@@ -215,7 +221,9 @@ impl CosineSchedule {
     pub fn new(cfg: &OptimConfig, total: u64) -> Self {
         Self {
             lr: cfg.lr,
-            warmup: (cfg.warmup_ratio * total as f64).round() as u64,
+            warmup: cfg
+                .warmup_steps
+                .unwrap_or_else(|| (cfg.warmup_ratio * total as f64).round() as u64),
             total,
             min_ratio: cfg.min_lr_ratio,
         }

@@ -20,11 +20,46 @@ pub mod geact;
 pub mod parity;
 
 use std::collections::{BTreeMap, HashMap};
+use std::path::Path;
 
 use candle_core::backprop::GradStore;
 use candle_core::{Tensor, Var};
 use rand::rngs::StdRng;
 use rand::Rng;
+
+/// The WAM families this build knows (`model.family` / `policy.json`'s `family`).
+pub const FAMILIES: &[&str] = &["fastwam", "geact"];
+
+/// The family a config without `model.family` means.
+pub const DEFAULT_FAMILY: &str = "fastwam";
+
+/// A family's [`crate::policy::PolicyModel`] from a policy directory's parts: `policy.json`
+/// (`spec`), the model config file, the WAM tensors (the family's own key names, strict), the
+/// weights file they came from (for errors) and the VAE.
+pub fn policy_model(
+    spec: &crate::policy::PolicySpec,
+    config: &Path,
+    tensors: HashMap<String, Tensor>,
+    weights: &Path,
+    vae: &Path,
+    device: &candle_core::Device,
+    dtype: candle_core::DType,
+) -> crate::policy::Result<Box<dyn crate::policy::PolicyModel>> {
+    Ok(match spec.family.as_str() {
+        "fastwam" => Box::new(fastwam::policy::FastWamPolicy::load(
+            spec, config, tensors, weights, vae, device, dtype,
+        )?),
+        "geact" => Box::new(geact::policy::GeActPolicy::load(
+            spec, config, tensors, weights, vae, device, dtype,
+        )?),
+        other => {
+            return Err(crate::policy::PolicyError::File {
+                path: config.with_file_name(crate::policy::POLICY_JSON),
+                msg: format!("family `{other}` is not one of {FAMILIES:?}"),
+            })
+        }
+    })
+}
 
 /// Errors of the WAM families (config, checkpoints, inputs).
 #[derive(Debug, thiserror::Error)]

@@ -217,12 +217,9 @@ pub fn training_time_policy(run: &Path, dtype: DType) -> robust_wam::policy::Pol
     use robust_wam::policy::{Policy, PolicyOptions, PolicySpec};
     use robust_wam::robust::RobustParams;
     use robust_wam::train::config::FinetuneConfig;
-    use robust_wam::wam::fastwam::FastWam;
-    use robust_wam::wam::WorldActionModel;
     use std::collections::{BTreeMap, HashMap};
 
     let cfg = FinetuneConfig::load(&run.join("config.yaml"), &[]).unwrap();
-    let mcfg = robust_wam::policy::read_model_config(&run.join("model_config.yaml")).unwrap();
     let ck = run.join("checkpoints/last/model.safetensors");
     let all: BTreeMap<String, Tensor> = candle_core::safetensors::load(&ck, &Device::Cpu)
         .unwrap()
@@ -233,13 +230,21 @@ pub fn training_time_policy(run: &Path, dtype: DType) -> robust_wam::policy::Pol
         .filter(|(k, _)| !k.starts_with("robust_wam."))
         .map(|(k, v)| (k.clone(), v.clone()))
         .collect();
-    let model = FastWam::from_tensors(&mcfg, wam, "ck", &Device::Cpu, dtype).unwrap();
-    let p = RobustParams::from_tensors(&all, &cfg.robust, model.action_width(), dtype).unwrap();
-    let extra = p.extra_tokens(&cfg.robust, model.action_horizon()).unwrap();
     let spec = PolicySpec::read(&run.join("policy.json")).unwrap();
+    let model = robust_wam::wam::policy_model(
+        &spec,
+        &run.join("model_config.yaml"),
+        wam,
+        &ck,
+        &spec.vae,
+        &Device::Cpu,
+        dtype,
+    )
+    .unwrap();
+    let p = RobustParams::from_tensors(&all, &cfg.robust, model.action_width(), dtype).unwrap();
+    let extra = p.extra_tokens(&cfg.robust, model.horizon()).unwrap();
     Policy::assemble(
         model,
-        mcfg,
         Some(extra),
         spec,
         run,

@@ -13,10 +13,13 @@ pub mod block;
 pub mod checkpoint;
 pub mod checkpointing;
 pub mod config;
+pub mod data;
 pub mod fixture;
 pub mod mot;
+pub mod policy;
 pub mod robust_fixture;
 pub mod stats;
+pub mod train;
 pub mod vae;
 pub mod video_dit;
 

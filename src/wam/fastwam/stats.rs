@@ -125,7 +125,12 @@ fn part(path: &Path, field: &str, keys: &Ordered, want: usize) -> anyhow::Result
             min.len()
         );
     }
-    Ok(MinMax { min, max })
+    Ok(MinMax {
+        min,
+        max,
+        q01: None,
+        q99: None,
+    })
 }
 
 #[cfg(test)]

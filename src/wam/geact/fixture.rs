@@ -240,6 +240,7 @@ impl GeActFixture {
             num_train_timesteps: 1000,
             latent_grid: [self.dim("h")?, self.dim("w")?],
             num_views: self.dim("V")?,
+            sample_n_frames: 500,
         })
     }
 

@@ -14,9 +14,12 @@
 
 pub mod checkpoint;
 pub mod config;
+pub mod data;
 pub mod fixture;
 pub mod model;
+pub mod policy;
 pub mod tables;
+pub mod train;
 pub mod vae;
 pub mod wam;
 

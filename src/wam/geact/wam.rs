@@ -40,6 +40,9 @@ fn default_text_len() -> usize {
 fn default_train_timesteps() -> usize {
     1000
 }
+fn default_sample_n_frames() -> usize {
+    500
+}
 
 /// The GE-Act model config (`configs/geact_*.yaml`): the DiT (`dit:`, the diffusers keys plus
 /// the action-expert settings) and the recipe keys of the reference's YAML that shape a
@@ -82,6 +85,10 @@ pub struct GeActConfig {
     pub latent_grid: [usize; 2],
     /// Camera views V of a sample.
     pub num_views: usize,
+    /// `sample_n_frames`: the memory frames are drawn from the last this many frames before
+    /// the action rows (500 LIBERO, 900 AgiBot).
+    #[serde(default = "default_sample_n_frames")]
+    pub sample_n_frames: usize,
 }
 
 impl GeActConfig {
