@@ -33,13 +33,19 @@ fn check_finetune(path: &Path) -> Result<Vec<String>, String> {
     let mut skipped = vec![];
     let cfg = FinetuneConfig::load(path, &[]).map_err(|e| e.to_string())?;
     cfg.validate().map_err(|e| e.to_string())?;
-    let mpath = root().join(&cfg.model.config);
-    let mcfg = FastWamConfig::from_yaml_file(&mpath)
-        .map_err(|e| format!("model.config {}: {e}", cfg.model.config.display()))?;
-    let mfacts = mcfg.facts(cfg.data.action_video_freq_ratio);
-    cfg.validate_model(&mfacts).map_err(|e| e.to_string())?;
-    if cfg.model.vae_config.is_none() {
+    let mfacts = robust_wam::commands::finetune::check_model(&cfg).map_err(|e| format!("{e:#}"))?;
+    if cfg.model.family == "fastwam" && cfg.model.vae_config.is_none() {
         return Err("model.vae_config is missing (the VAE architecture)".into());
+    }
+    // the paper's K: LIBERO 8 × 2 = 16, RoboTwin 8 × 3 = 24
+    let name = path.file_name().unwrap().to_string_lossy();
+    for (tag, k) in [("libero", 16), ("robotwin", 24)] {
+        if name.ends_with(&format!("_{tag}.yaml")) && cfg.robust.num_queries() != k {
+            return Err(format!(
+                "K = {}, the paper's {tag} K is {k}",
+                cfg.robust.num_queries()
+            ));
+        }
     }
     if let Some(p) = &cfg.model.checkpoint {
         if !root().join(p).exists() {
@@ -50,6 +56,7 @@ fn check_finetune(path: &Path) -> Result<Vec<String>, String> {
         if !root().join(v).exists() {
             skipped.push(format!("model.vae {}", v.display()));
         }
+        let _ = &v;
     } else {
         return Err("model.vae is missing".into());
     }

@@ -429,6 +429,26 @@ pub fn model_facts(cfg: &FinetuneConfig, path: &Path) -> anyhow::Result<crate::w
     }
 }
 
+/// Read the run's model config with its family and run every check that needs no data or
+/// weights: the recipe against the model's frame layout and the family's own checks (image
+/// size, cameras, text, VAE keys). Returns the model's facts.
+pub fn check_model(cfg: &FinetuneConfig) -> anyhow::Result<crate::wam::ModelFacts> {
+    fn check<F: TrainFamily>(cfg: &FinetuneConfig) -> anyhow::Result<crate::wam::ModelFacts> {
+        let text = std::fs::read_to_string(&cfg.model.config)
+            .with_context(|| format!("model.config {}", cfg.model.config.display()))?;
+        let m = F::read_config(&text)
+            .with_context(|| format!("model.config {}", cfg.model.config.display()))?;
+        let facts = F::facts(&m, cfg);
+        cfg.validate_model(&facts)?;
+        F::validate(&m, cfg)?;
+        Ok(facts)
+    }
+    match cfg.model.family.as_str() {
+        "geact" => check::<GeActFamily>(cfg),
+        _ => check::<FastWamFamily>(cfg),
+    }
+}
+
 /// A finetune config's base model (its checkpoint or the seeded random init, f32) with its VAE
 /// as a policy model, and the family's normalisation and text width.
 pub fn base_policy_model(

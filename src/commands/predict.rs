@@ -230,8 +230,9 @@ pub fn policy_from_config(
 }
 
 /// One dataset frame as a policy sees it: the images of the policy's cameras, the raw proprio
-/// row, the episode's task, and the ground-truth actions `t .. t+L−1` (raw, each index past
-/// the episode's end clamped to its last frame; `valid_steps` of them are inside the episode).
+/// row, the episode's task, and the ground-truth actions `t+o .. t+o+L−1` (`o` the family's
+/// [`crate::policy::PolicyModel::action_offset`]: 0 for FastWAM, 1 for GE-Act; raw, each index
+/// past the episode's end clamped to its last frame; `valid_steps` of them are inside it).
 #[derive(Debug, Clone)]
 pub struct DatasetFrame {
     /// One image per camera of the policy.
@@ -242,7 +243,7 @@ pub struct DatasetFrame {
     pub task: String,
     /// `[L, a]` row-major raw actions, clamped at the episode's end.
     pub actions: Vec<f32>,
-    /// Action steps inside the episode (`min(L, len − t)`).
+    /// Action steps inside the episode (`min(L, len − t − o)`, at least 1).
     pub valid_steps: usize,
 }
 
@@ -271,9 +272,10 @@ pub fn dataset_frame(
     let (s, sd) = ds.column_f32(episode, &spec.state_key)?;
     let state = s[frame * sd..(frame + 1) * sd].to_vec();
     let (a, ad) = ds.column_f32(episode, &spec.action_key)?;
+    let o = policy.model().action_offset();
     let actions = (0..policy.horizon())
         .flat_map(|i| {
-            let f = (frame + i).min(ep.length - 1);
+            let f = (frame + o + i).min(ep.length - 1);
             a[f * ad..(f + 1) * ad].to_vec()
         })
         .collect();
@@ -282,7 +284,10 @@ pub fn dataset_frame(
         state,
         task: ep.tasks.first().cloned().unwrap_or_default(),
         actions,
-        valid_steps: policy.horizon().min(ep.length - frame),
+        valid_steps: policy
+            .horizon()
+            .min(ep.length.saturating_sub(frame + o))
+            .max(1),
     })
 }
 

@@ -442,6 +442,9 @@ pub trait PolicyModel: Send + Sync {
     fn text_dim(&self) -> usize;
     /// The sampler steps of the model config.
     fn default_steps(&self) -> usize;
+    /// The dataset frame of a chunk's first action relative to the observed frame `t`
+    /// (FastWAM: 0, actions `t .. t+L−1`; GE-Act: 1, actions `t+1 .. t+T`).
+    fn action_offset(&self) -> usize;
     /// The device.
     fn device(&self) -> &Device;
     /// The compute dtype.

@@ -135,7 +135,7 @@ pub enum TextSource {
     Umt5Cache {
         /// The cache directory.
         dir: PathBuf,
-        /// The encoder id in the cache file names (`wan22ti2v5b`).
+        /// The encoder id in the cache file names ([`crate::text::UMT5_CACHE_ENC_ID`] by default).
         #[serde(default = "d_enc_id")]
         enc_id: String,
     },
@@ -143,7 +143,7 @@ pub enum TextSource {
     T5Cache {
         /// The cache directory.
         dir: PathBuf,
-        /// The encoder id in the cache file names (`ltxvideo`).
+        /// The encoder id in the cache file names ([`crate::text::T5_CACHE_ENC_ID`] by default).
         #[serde(default = "d_t5_enc_id")]
         enc_id: String,
     },
@@ -949,28 +949,28 @@ mod tests {
         FinetuneConfig::from_yaml(TINY, &o, "robust_tiny.yaml")
     }
 
+    /// Every shipped finetune config parses, validates alone and round-trips through the YAML
+    /// a run saves (tests/configs.rs checks them against their models and datasets).
     #[test]
     fn shipped_configs_parse_and_validate() {
-        for (name, text, k) in [
-            ("tiny", TINY, 8),
-            (
-                "libero",
-                include_str!("../../configs/robust_fastwam_libero.yaml"),
-                16,
-            ),
-            (
-                "robotwin",
-                include_str!("../../configs/robust_fastwam_robotwin.yaml"),
-                24,
-            ),
-        ] {
-            let c = FinetuneConfig::from_yaml(text, &[], name).unwrap();
+        let dir = Path::new(env!("CARGO_MANIFEST_DIR")).join("configs");
+        let mut n = 0;
+        for e in std::fs::read_dir(&dir).unwrap() {
+            let p = e.unwrap().path();
+            let name = p.file_name().unwrap().to_string_lossy().to_string();
+            if !(name.starts_with("robust_") && name.ends_with(".yaml")) || name.contains("model") {
+                continue;
+            }
+            let text = std::fs::read_to_string(&p).unwrap();
+            let c = FinetuneConfig::from_yaml(&text, &[], &name).unwrap();
             c.validate().unwrap();
-            assert_eq!(c.robust.num_queries(), k, "{name}");
-            // the resolved config round-trips
-            let again = FinetuneConfig::from_yaml(&c.to_yaml(), &[], name).unwrap();
-            assert_eq!(c, again);
+            assert!(c.robust.num_queries() > 0, "{name}");
+            let again = FinetuneConfig::from_yaml(&c.to_yaml(), &[], &name).unwrap();
+            assert_eq!(c, again, "{name}");
+            n += 1;
         }
+        assert!(n >= 4, "{n} finetune configs");
+        assert_eq!(tiny(&[]).unwrap().robust.num_queries(), 8);
         tiny(&[]).unwrap().validate_against(&facts()).unwrap();
     }
 
@@ -1009,12 +1009,22 @@ mod tests {
     /// the queries' cameras = the video stream's; each error names both values and the fix.
     #[test]
     fn recipe_is_checked_against_the_frame_layout() {
-        let libero = include_str!("../../configs/robust_fastwam_libero.yaml");
+        // the LIBERO recipe: a video frame every r = 4 action steps, L = 32 → 8 future frames;
+        // T_f = 8 queries per camera at Δ = 4
         let cfg = |over: &[&str]| {
-            let o: Vec<String> = over.iter().map(|s| s.to_string()).collect();
-            FinetuneConfig::from_yaml(libero, &o, "libero.yaml").unwrap()
+            let mut o: Vec<String> = [
+                "data.action_video_freq_ratio=4",
+                "data.video_cameras=[observation.images.image, observation.images.wrist_image]",
+                "robust.cameras=[observation.images.image, observation.images.wrist_image]",
+                "robust.t_f=8",
+                "robust.frame_stride=4",
+            ]
+            .iter()
+            .map(|s| s.to_string())
+            .collect();
+            o.extend(over.iter().map(|s| s.to_string()));
+            FinetuneConfig::from_yaml(TINY, &o, "libero.yaml").unwrap()
         };
-        // FastWAM LIBERO: a video frame every r = 4 action steps, L = 32 → 8 future frames
         let m = ModelFacts {
             action_dim: 7,
             proprio_dim: 8,

@@ -11,7 +11,7 @@
 //! `z*_{j,c}` = the stored target of frame `min(t + offset_j, len − 1)` of camera c (offset_j
 //! = j·Δ, or 0 for the current-frame ablation). A family's [`WindowBatcher`] turns windows into
 //! its own batch (which frames, which action rows, the VAE), with an RNG that is a pure function
-//! of the micro-batch index for any random choice of its recipe (GE-Act's memory frames).
+//! of the micro-batch index for any random choice of its recipe (e.g. which memory frames).
 //!
 //! Targets stored every `s`-th frame (`extract-targets --frame-stride s`, rows `0, s, 2s, …`):
 //! a run with queries then starts windows only at stored frames (`t = 0, s, 2s, …`; the config

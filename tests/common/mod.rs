@@ -253,3 +253,125 @@ pub fn training_time_policy(run: &Path, dtype: DType) -> robust_wam::policy::Pol
     )
     .unwrap()
 }
+
+/// The Python interpreter of the venv that `make deps` builds (with openpi-client); fails
+/// loudly when it is missing.
+pub fn venv_python() -> PathBuf {
+    if let Some(p) = std::env::var_os("ROBUST_WAM_SERVE_PYTHON") {
+        return PathBuf::from(p);
+    }
+    let p = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join(".venv-serve/bin/python");
+    assert!(
+        p.exists(),
+        "{} is missing: run `make deps` (it creates .venv-serve with openpi-client from PyPI)",
+        p.display()
+    );
+    p
+}
+
+/// `serve --port 0 --checkpoint EX` driven by the stock openpi-client
+/// (tests/serve_openpi_client.py, model mode, cameras corner + gripper); the first served chunk
+/// (`n_values` numbers) must equal `robust-wam predict` on the same images, state and prompt;
+/// then Ctrl-C stops the server cleanly.
+pub fn serve_matches_predict(python: &Path, ex: &Path, tmp: &Path, n_values: usize) {
+    use std::io::{BufRead, BufReader};
+    use std::process::{Command, Stdio};
+    let mut server = bin()
+        .args(["serve", "--port", "0", "--checkpoint"])
+        .arg(ex)
+        .stdout(Stdio::piped())
+        .stderr(Stdio::piped())
+        .spawn()
+        .unwrap();
+    let mut stdout = BufReader::new(server.stdout.take().unwrap());
+    let mut first = String::new();
+    stdout.read_line(&mut first).unwrap();
+    let port: u16 = first
+        .split("ws://")
+        .nth(1)
+        .and_then(|s| s.split_whitespace().next())
+        .and_then(|a| a.rsplit(':').next())
+        .and_then(|p| p.parse().ok())
+        .unwrap_or_else(|| panic!("no address in the first line {first:?}"));
+    let stderr = server.stderr.take().unwrap();
+    let log = std::thread::spawn(move || {
+        let mut s = String::new();
+        std::io::Read::read_to_string(&mut BufReader::new(stderr), &mut s).unwrap();
+        s
+    });
+
+    let dump = tmp.join("dump");
+    let script = concat!(env!("CARGO_MANIFEST_DIR"), "/tests/serve_openpi_client.py");
+    let client = Command::new(&python)
+        .args([script, "127.0.0.1", &port.to_string(), "model"])
+        .arg(&dump)
+        .output()
+        .unwrap();
+
+    // Ctrl-C: a clean stop with exit status 0.
+    let _ = Command::new("kill")
+        .args(["-INT", &server.id().to_string()])
+        .status();
+    let status = server.wait().unwrap();
+    let mut rest = String::new();
+    std::io::Read::read_to_string(&mut stdout, &mut rest).unwrap();
+    let log = log.join().unwrap();
+    ok(&client, "the openpi-client script");
+    eprintln!("{}", String::from_utf8_lossy(&client.stdout));
+    assert!(
+        status.success(),
+        "serve exited with {status}:\n{first}{rest}\n{log}"
+    );
+    assert!(rest.contains("policy ready"), "{rest}");
+    assert!(log.contains("server stopped"), "{log}");
+    assert!(log.contains("total"), "no per-request latency line:\n{log}");
+
+    // The served chunk equals `robust-wam predict` on the same input.
+    let obs: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(dump.join("obs.json")).unwrap()).unwrap();
+    let state: Vec<String> = obs["state"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|v| format!("{}", v.as_f64().unwrap() as f32))
+        .collect();
+    let pred = tmp.join("predict.json");
+    let mut c = bin();
+    c.args(["predict", "--checkpoint"]).arg(ex);
+    for cam in ["observation.images.corner", "observation.images.gripper"] {
+        c.arg("--image").arg(format!(
+            "{cam}={}",
+            dump.join(format!("{cam}.png")).display()
+        ));
+    }
+    c.args([
+        "--state",
+        &state.join(","),
+        "--prompt",
+        obs["prompt"].as_str().unwrap(),
+    ])
+    .arg("--out")
+    .arg(&pred);
+    ok(&c.output().unwrap(), "predict");
+    let p: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(&pred).unwrap()).unwrap();
+    let flat = |v: &serde_json::Value| -> Vec<f32> {
+        v.as_array()
+            .unwrap()
+            .iter()
+            .flat_map(|r| {
+                r.as_array()
+                    .unwrap()
+                    .iter()
+                    .map(|x| x.as_f64().unwrap() as f32)
+            })
+            .collect()
+    };
+    let served = flat(&obs["actions"]);
+    let predicted = flat(&p["actions"]);
+    assert_eq!(served.len(), n_values);
+    assert_eq!(
+        served, predicted,
+        "serve and predict disagree on the same input"
+    );
+}

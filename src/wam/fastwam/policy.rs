@@ -96,6 +96,9 @@ impl PolicyModel for FastWamPolicy {
     fn default_steps(&self) -> usize {
         self.model.config().num_inference_steps
     }
+    fn action_offset(&self) -> usize {
+        0
+    }
     fn device(&self) -> &Device {
         self.model.device()
     }

@@ -111,6 +111,9 @@ impl PolicyModel for GeActPolicy {
     fn default_steps(&self) -> usize {
         self.model.config().num_inference_steps
     }
+    fn action_offset(&self) -> usize {
+        1
+    }
     fn device(&self) -> &Device {
         self.model.dit.device()
     }
