@@ -41,6 +41,7 @@ bench:
 	$(CARGO) bench --bench teacher
 	$(CARGO) bench --bench umt5
 	$(CARGO) bench --bench fastwam
+	$(CARGO) bench --bench geact
 	$(CARGO) bench --bench serve
 
 ## The MetaWorld closed-loop harness's environment (scripts/eval_metaworld.py, docs/eval.md): the
