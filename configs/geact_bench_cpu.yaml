@@ -1,7 +1,7 @@
 # The larger CPU benchmark config of benches/geact.rs (random weights, bench only): the real
 # LIBERO GE-Act's shape at a few layers — D 512 = 8 × 64, Da 128 = 4 × 32 (the real head widths
 # and the real D/Da = 4), 4 layers (cross-view self-attention on blocks 0 and 3), C 128 latent
-# channels, T5-XXL-wide text (4096); 23.6 M parameters. The clip geometry is LIBERO's
+# channels, T5-XXL-wide text (4096); 24.47 M parameters. The clip geometry is LIBERO's
 # (configs/geact_libero.yaml): 2 views, 4 memory + 2 future latent frames on an 8 × 8 grid
 # (384 tokens per view, 768 per sample), 36 actions of 15 channels behind the state token,
 # 128 text tokens.
