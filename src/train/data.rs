@@ -463,7 +463,7 @@ impl<M: WorldActionModel, B: WindowBatcher<M>> LeRobotSource<M, B> {
         &mut self,
         windows: &[(usize, usize)],
     ) -> Result<(M::Batch, Option<Tensor>), TrainError> {
-        let mut rng = StdRng::seed_from_u64(splitmix64(self.data.spec.seed ^ 0xe7a1_5e7));
+        let mut rng = StdRng::seed_from_u64(splitmix64(self.data.spec.seed ^ 0x0e7a_15e7));
         self.batch_with(windows, &mut rng)
     }
 }

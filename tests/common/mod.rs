@@ -302,7 +302,7 @@ pub fn serve_matches_predict(python: &Path, ex: &Path, tmp: &Path, n_values: usi
 
     let dump = tmp.join("dump");
     let script = concat!(env!("CARGO_MANIFEST_DIR"), "/tests/serve_openpi_client.py");
-    let client = Command::new(&python)
+    let client = Command::new(python)
         .args([script, "127.0.0.1", &port.to_string(), "model"])
         .arg(&dump)
         .output()
