@@ -33,8 +33,10 @@ build:
 
 ## The whole pipeline on the embedded default (committed MetaWorld dataset, tiny DINOv3 teacher,
 ## tiny FastWAM): extract-targets → finetune → export → predict → eval, artifacts under runs/demo/.
+## `make demo FAMILY=geact`: the same on a tiny GE-Act, under runs/demo-geact/.
+FAMILY ?= fastwam
 demo: build
-	./scripts/demo.sh
+	FAMILY=$(FAMILY) ./scripts/demo.sh
 
 ## Benchmarks (release build): teacher, umT5 and FastWAM speed and memory vs PyTorch when present.
 bench:
