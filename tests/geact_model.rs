@@ -229,3 +229,96 @@ fn draws_are_seeded_and_fit_the_batch() {
         .unwrap();
     assert_eq!(l1, l2);
 }
+
+/// `gradient_checkpointing: true` (the reference's training setting) recomputes every block in
+/// the backward and gives the plain backward's loss and gradients — every DiT tensor, the
+/// queries and a tensor of the extra loss — up to float rounding, with and without queries.
+#[test]
+fn checkpointed_step_gives_the_plain_gradients() {
+    use robust_wam::wam::parity::compare_with;
+    let fx = fixture();
+    let mut cfg = fx.geact_config().unwrap();
+    let plain = GeAct::new(fx.model(DType::F32).unwrap(), &cfg).unwrap();
+    cfg.gradient_checkpointing = true;
+    let ckpt = GeAct::new(fx.model(DType::F32).unwrap(), &cfg).unwrap();
+    let (batch, draws) = fx.training_inputs().unwrap();
+    let d = plain.action_width();
+    let q = candle_core::Var::from_tensor(
+        &robust_wam::wam::randn(
+            &mut rand::rngs::StdRng::seed_from_u64(5),
+            &[1, 3, d],
+            &Device::Cpu,
+        )
+        .unwrap(),
+    )
+    .unwrap();
+    let w = candle_core::Var::from_tensor(
+        &robust_wam::wam::randn(
+            &mut rand::rngs::StdRng::seed_from_u64(6),
+            &[4, d],
+            &Device::Cpu,
+        )
+        .unwrap(),
+    )
+    .unwrap();
+    let extra = ExtraActionTokens {
+        tokens: q.as_tensor().clone(),
+        positions: vec![Some(2.0), Some(5.0), None],
+    };
+    let head = |h: &Tensor| -> candle_core::Result<Tensor> {
+        h.broadcast_matmul(&w.as_tensor().t()?)?.sqr()?.mean_all()? * 0.1
+    };
+    for with_queries in [false, true] {
+        let ex = with_queries.then_some(&extra);
+        let loss: Option<robust_wam::wam::ExtraLoss> = with_queries.then_some(&head);
+        let extra_vars = if with_queries {
+            vec![q.clone(), w.clone()]
+        } else {
+            vec![]
+        };
+        let a = plain
+            .training_step(&batch, &draws, ex, &extra_vars, loss)
+            .unwrap();
+        let b = ckpt
+            .training_step(&batch, &draws, ex, &extra_vars, loss)
+            .unwrap();
+        let c = compare_with("loss", &b.loss, &a.loss, 1e-6, 1e-5).unwrap();
+        assert!(c.pass, "{c:?}");
+        let mut vars: Vec<(String, candle_core::Var)> = plain
+            .trainable_vars()
+            .into_iter()
+            .zip(ckpt.trainable_vars())
+            .map(|((k, _), (_, v))| (k, v))
+            .collect();
+        let pv: Vec<candle_core::Var> = plain.trainable_vars().into_iter().map(|x| x.1).collect();
+        let (mut worst, mut n) = (0f64, 0);
+        for (i, (k, v)) in vars.drain(..).enumerate() {
+            let gp = a.grads.get(pv[i].as_tensor());
+            let gc = b.grads.get(v.as_tensor());
+            match (gp, gc) {
+                (None, None) => assert!(VIDEO_HEAD.contains(&k.as_str()), "{k}: no gradient"),
+                (Some(gp), Some(gc)) => {
+                    let c = compare_with(&k, gc, gp, 1e-6, 1e-4).unwrap();
+                    assert!(c.pass, "{k}: {c:?}");
+                    worst = worst.max(c.max_abs);
+                    n += 1;
+                }
+                _ => panic!("{k}: a gradient in one path only"),
+            }
+        }
+        for v in &extra_vars {
+            let c = compare_with(
+                "extra",
+                b.grads.get(v.as_tensor()).expect("extra var grad"),
+                a.grads.get(v.as_tensor()).unwrap(),
+                1e-6,
+                1e-4,
+            )
+            .unwrap();
+            assert!(c.pass, "{c:?}");
+        }
+        eprintln!(
+            "checkpointed vs plain (queries: {with_queries}): {n} gradients, worst abs {worst:.2e}"
+        );
+    }
+}

@@ -241,6 +241,7 @@ impl GeActFixture {
             latent_grid: [self.dim("h")?, self.dim("w")?],
             num_views: self.dim("V")?,
             sample_n_frames: 500,
+            gradient_checkpointing: false,
         })
     }
 

@@ -15,6 +15,8 @@ use candle_nn::{VarBuilder, VarMap};
 
 use super::config::GeActDitConfig;
 use super::tables;
+use candle_core::backprop::GradStore;
+
 use crate::nn::attention::mask_to_bias;
 use crate::nn::{gelu_tanh, layer_norm, multi_head_attention, rms_norm, Linear};
 use crate::wam::{check_strict, Result, WamError};
@@ -312,6 +314,52 @@ impl ActionBlock {
     }
 }
 
+/// The video stream before its blocks (shared by every block).
+struct VideoPre {
+    /// `[(B V), S, D]` input tokens.
+    xs: Tensor,
+    /// `[(B V), S, 6D]` per-token modulation.
+    temb: Tensor,
+    /// `[(B V), S, D]` the head's embedding.
+    e: Tensor,
+    /// `[B, Lt, D]` projected text.
+    ctx: Tensor,
+    /// `[B, 1, 1, Lt]` text padding bias.
+    bias: Tensor,
+    rope: Rope,
+    n_view: usize,
+}
+
+impl VideoPre {
+    fn block(&self, blk: &VideoBlock, xs: &Tensor) -> CResult<Tensor> {
+        blk.forward(
+            xs,
+            &self.temb,
+            &self.rope,
+            &self.ctx,
+            &self.bias,
+            self.n_view,
+        )
+    }
+}
+
+/// The action stream before its blocks.
+struct ActionPre {
+    /// `[B, K + 1 + T, Da]` input tokens.
+    hs: Tensor,
+    /// `[B, Sa, 6Da]` per-token modulation.
+    temb: Tensor,
+    /// `[B, Sa, Da]` the head's embedding.
+    e: Tensor,
+    rope: Rope,
+    /// Extra tokens K.
+    k: usize,
+    /// Tokens before the actions (K + state).
+    skip: usize,
+    /// Actions T.
+    t: usize,
+}
+
 /// The video-side inputs of one forward.
 #[derive(Debug, Clone)]
 pub struct VideoInputs<'a> {
@@ -556,10 +604,31 @@ impl GeActDit {
         head: bool,
     ) -> Result<(Vec<Tensor>, Option<Tensor>)> {
         let (b, s) = self.check_video(v)?;
+        let pre = self.video_pre(v, b, s)?;
+        let mut xs = pre.xs.clone();
+        let mut outs = Vec::with_capacity(self.blocks.len());
+        for blk in &self.blocks {
+            xs = pre.block(blk, &xs)?;
+            outs.push(xs.clone());
+        }
+        let pred = if head {
+            let sh = self.table.narrow(0, 0, 1)?.broadcast_add(&pre.e)?;
+            let sc = self.table.narrow(0, 1, 1)?.broadcast_add(&pre.e)?;
+            let y = modulate(&layer_norm(&xs, None, None, 1e-6)?, &sh, &sc)?;
+            Some(self.proj_out.forward(&y)?)
+        } else {
+            None
+        };
+        Ok((outs, pred))
+    }
+
+    /// Everything of the video stream before its blocks: the input tokens, the per-token
+    /// modulation, the projected text with its bias, the RoPE tables.
+    fn video_pre(&self, v: &VideoInputs, b: usize, s: usize) -> Result<VideoPre> {
         let dt = self.dtype;
         let d = self.cfg.dim();
         let bv = b * v.n_view;
-        let mut xs = self.proj_in.forward(&v.latents.to_dtype(dt)?)?; // [(B V), S, D]
+        let xs = self.proj_in.forward(&v.latents.to_dtype(dt)?)?; // [(B V), S, D]
         let (temb, e) = self.time_embed.forward(v.timestep, dt, &self.device)?;
         let temb = temb.reshape((b, v.n_view, s, 6 * d))?;
         let e = e.reshape((b, v.n_view, s, d))?;
@@ -575,20 +644,15 @@ impl GeActDit {
         let bias =
             mask_to_bias(v.text_mask, TEXT_PAD_BIAS, dt)?.reshape((b, 1, 1, v.text.dim(1)?))?;
         let rope = self.video_rope(v.frames, v.height, v.width)?;
-        let mut outs = Vec::with_capacity(self.blocks.len());
-        for blk in &self.blocks {
-            xs = blk.forward(&xs, &temb, &rope, &ctx, &bias, v.n_view)?;
-            outs.push(xs.clone());
-        }
-        let pred = if head {
-            let sh = self.table.narrow(0, 0, 1)?.broadcast_add(&e)?;
-            let sc = self.table.narrow(0, 1, 1)?.broadcast_add(&e)?;
-            let y = modulate(&layer_norm(&xs, None, None, 1e-6)?, &sh, &sc)?;
-            Some(self.proj_out.forward(&y)?)
-        } else {
-            None
-        };
-        Ok((outs, pred))
+        Ok(VideoPre {
+            xs,
+            temb,
+            e,
+            ctx,
+            bias,
+            rope,
+            n_view: v.n_view,
+        })
     }
 
     /// Per-layer cross-attention keys/values of the action expert over video block outputs.
@@ -619,6 +683,28 @@ impl GeActDit {
     /// the extra tokens' positions, then the state at 0 and action k at k (without a state:
     /// action k at k − 1); the head drops the extra tokens and the state.
     pub fn action_forward(&self, a: &ActionInputs, cache: &VideoCache) -> Result<ActionOutput> {
+        let pre = self.action_pre(a)?;
+        let b = a.actions.dim(0)?;
+        if cache.kv.len() != self.action_blocks.len() {
+            return Err(WamError::Input(
+                "video cache has the wrong number of layers".into(),
+            ));
+        }
+        let mut hs = pre.hs.clone();
+        for (blk, kv) in self.action_blocks.iter().zip(&cache.kv) {
+            if kv.k.dim(0)? != b {
+                return Err(WamError::Input(format!(
+                    "video cache batch {} for action batch {b}",
+                    kv.k.dim(0)?
+                )));
+            }
+            hs = blk.forward(&hs, &pre.temb, &pre.rope, kv)?;
+        }
+        self.action_finish(&pre, &hs)
+    }
+
+    /// Everything of the action stream before its blocks (tokens, per-token modulation, RoPE).
+    fn action_pre(&self, a: &ActionInputs) -> Result<ActionPre> {
         let dt = self.dtype;
         let (b, t, ch) = a.actions.dims3()?;
         if ch != self.cfg.a_in() || a.timestep.len() != b {
@@ -685,33 +771,144 @@ impl GeActDit {
         let temb = temb.reshape((b, sa, 6 * da))?;
         let e = e.reshape((b, sa, da))?;
         let rope = self.action_rope(&positions)?;
-        if cache.kv.len() != self.action_blocks.len() {
-            return Err(WamError::Input(
-                "video cache has the wrong number of layers".into(),
-            ));
-        }
-        for (blk, kv) in self.action_blocks.iter().zip(&cache.kv) {
-            if kv.k.dim(0)? != b {
-                return Err(WamError::Input(format!(
-                    "video cache batch {} for action batch {b}",
-                    kv.k.dim(0)?
-                )));
-            }
-            hs = blk.forward(&hs, &temb, &rope, kv)?;
-        }
+        Ok(ActionPre {
+            hs,
+            temb,
+            e,
+            rope,
+            k,
+            skip: k + n_state,
+            t,
+        })
+    }
+
+    /// The action head on the last block's output: the extra tokens' states and the velocity.
+    fn action_finish(&self, pre: &ActionPre, hs: &Tensor) -> Result<ActionOutput> {
+        let (k, t) = (pre.k, pre.t);
         let extra_hidden = if k > 0 {
             Some(hs.narrow(1, 0, k)?)
         } else {
             None
         };
-        let skip = k + n_state;
+        let skip = pre.skip;
         let x = hs.narrow(1, skip, t)?;
-        let e = e.narrow(1, skip, t)?;
+        let e = pre.e.narrow(1, skip, t)?;
         let sh = self.action_table.narrow(0, 0, 1)?.broadcast_add(&e)?;
         let sc = self.action_table.narrow(0, 1, 1)?.broadcast_add(&e)?;
         let y = modulate(&layer_norm(&x, None, None, 1e-6)?, &sh, &sc)?;
         let pred = self.action_proj_out.forward(&y)?;
         Ok(ActionOutput { pred, extra_hidden })
+    }
+
+    /// The joint forward (§6) and its backward with gradient checkpointing (the reference
+    /// trains with `gradient_checkpointing`): the forward keeps only every block's (detached)
+    /// input on both streams; the backward recomputes one block at a time and back-propagates
+    /// `⟨block output, upstream gradient⟩` — the action blocks last to first (each also hands a
+    /// gradient to the video output it cross-attends to), then the video blocks last to first
+    /// (upstream = the next block's input gradient + the action block's). The parts before the
+    /// blocks (embeddings, time modulation, text projection, extra tokens) stay in the graph, so
+    /// their gradients arrive through every segment that reads them. `loss_of` maps the action
+    /// output to the scalar to minimise; gradients are summed for `vars`. Peak activation memory
+    /// drops from every block's to one block's plus the boundaries, for one extra forward.
+    ///
+    /// Returns (the detached loss, the detached action output, the gradients).
+    pub fn checkpointed_backward(
+        &self,
+        v: &VideoInputs,
+        a: &ActionInputs,
+        vars: &[Tensor],
+        loss_of: &dyn Fn(&ActionOutput) -> Result<Tensor>,
+    ) -> Result<(Tensor, ActionOutput, GradStore)> {
+        let (b, s) = self.check_video(v)?;
+        let vp = self.video_pre(v, b, s)?;
+        let n = self.blocks.len();
+        let kv_of = |blk: &ActionBlock, o: &Tensor| -> CResult<CrossKv> {
+            let (bv, s, d) = o.dims3()?;
+            blk.cross_kv(&o.reshape((bv / vp.n_view, vp.n_view * s, d))?)
+        };
+        // forward, keeping the detached boundaries: bv[i] is block i's input, bv[n] the last output
+        let mut bvs = vec![vp.xs.clone()];
+        for (i, blk) in self.blocks.iter().enumerate() {
+            let x = if i == 0 {
+                vp.xs.clone()
+            } else {
+                bvs[i].clone()
+            };
+            bvs.push(vp.block(blk, &x)?.detach());
+        }
+        let ap = self.action_pre(a)?;
+        let mut bas = vec![ap.hs.clone()];
+        for (i, blk) in self.action_blocks.iter().enumerate() {
+            let kv = kv_of(blk, &bvs[i + 1])?;
+            let x = if i == 0 {
+                ap.hs.clone()
+            } else {
+                bas[i].clone()
+            };
+            bas.push(blk.forward(&x, &ap.temb, &ap.rope, &kv)?.detach());
+        }
+        // the head and the loss from the last action boundary
+        let xa = Var::from_tensor(&bas[n])?;
+        let out = self.action_finish(&ap, xa.as_tensor())?;
+        let loss = loss_of(&out)?;
+        let mut grads = loss.backward()?;
+        let mut ga = grads.remove(xa.as_tensor());
+        let mut gvo: Vec<Option<Tensor>> = vec![None; n];
+        let add = |x: Option<Tensor>, y: Option<&Tensor>| -> CResult<Option<Tensor>> {
+            Ok(match (x, y) {
+                (Some(x), Some(y)) => Some((x + y)?),
+                (None, Some(y)) => Some(y.clone()),
+                (x, None) => x,
+            })
+        };
+        let accumulate = |into: &mut GradStore, from: &GradStore| -> CResult<()> {
+            for t in vars {
+                if let Some(g) = from.get(t) {
+                    let sum = match into.get(t) {
+                        Some(g0) => (g0 + g)?,
+                        None => g.clone(),
+                    };
+                    into.insert(t, sum);
+                }
+            }
+            Ok(())
+        };
+        // the action blocks, last to first
+        for i in (0..n).rev() {
+            let Some(g_out) = ga.take() else { break };
+            let blk = &self.action_blocks[i];
+            let vin = Var::from_tensor(&bvs[i + 1])?;
+            let kv = kv_of(blk, vin.as_tensor())?;
+            let ain = (i > 0).then(|| Var::from_tensor(&bas[i])).transpose()?;
+            let x = ain
+                .as_ref()
+                .map_or_else(|| ap.hs.clone(), |v| v.as_tensor().clone());
+            let y = blk.forward(&x, &ap.temb, &ap.rope, &kv)?;
+            let g = (y * g_out)?.sum_all()?.backward()?;
+            accumulate(&mut grads, &g)?;
+            gvo[i] = g.get(vin.as_tensor()).cloned();
+            ga = ain.and_then(|v| g.get(v.as_tensor()).cloned());
+        }
+        // the video blocks, last to first
+        let mut gv: Option<Tensor> = None;
+        for i in (0..n).rev() {
+            let Some(g_out) = add(gv.take(), gvo[i].as_ref())? else {
+                continue;
+            };
+            let vin = (i > 0).then(|| Var::from_tensor(&bvs[i])).transpose()?;
+            let x = vin
+                .as_ref()
+                .map_or_else(|| vp.xs.clone(), |v| v.as_tensor().clone());
+            let y = vp.block(&self.blocks[i], &x)?;
+            let g = (y * g_out)?.sum_all()?.backward()?;
+            accumulate(&mut grads, &g)?;
+            gv = vin.and_then(|v| g.get(v.as_tensor()).cloned());
+        }
+        let out = ActionOutput {
+            pred: out.pred.detach(),
+            extra_hidden: out.extra_hidden.map(|h| h.detach()),
+        };
+        Ok((loss.detach(), out, grads))
     }
 
     /// The joint forward (§6): video blocks, their cache, the action expert.

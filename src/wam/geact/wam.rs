@@ -89,6 +89,10 @@ pub struct GeActConfig {
     /// the action rows (500 LIBERO, 900 AgiBot).
     #[serde(default = "default_sample_n_frames")]
     pub sample_n_frames: usize,
+    /// `gradient_checkpointing`: recompute every block in the backward instead of keeping its
+    /// activations ([`GeActDit::checkpointed_backward`]; the reference trains with it on).
+    #[serde(default)]
+    pub gradient_checkpointing: bool,
 }
 
 impl GeActConfig {
@@ -207,6 +211,13 @@ pub struct GeActObservation {
     pub text_mask: Tensor,
     /// Views V.
     pub n_view: usize,
+}
+
+/// `mean((v̂ − (ε − a))²)` in f32 (§8).
+fn action_loss(pred: &Tensor, target: &Tensor) -> Result<Tensor> {
+    Ok((pred.to_dtype(DType::F32)? - target.to_dtype(DType::F32)?)?
+        .sqr()?
+        .mean_all()?)
 }
 
 /// The σ levels of the default `FlowMatchEulerDiscreteScheduler` (shift 1): `σ_i =
@@ -354,6 +365,28 @@ impl GeAct {
         draws: &GeActDraws,
         extra: Option<&ExtraActionTokens>,
     ) -> Result<GeActLoss> {
+        self.with_training_inputs(batch, draws, extra, |dit, vi, ai, target| {
+            let (_, out) = dit.forward(vi, ai, false)?;
+            let loss = action_loss(&out.pred, target)?;
+            Ok((loss, out.pred, out.extra_hidden))
+        })
+    }
+
+    /// The step's inputs (§8: caption dropout, σ and t_a, the noisy actions and latents), handed
+    /// to `run` with the flow-matching target `ε − a`; `run` returns (loss, prediction, extra
+    /// hidden states).
+    fn with_training_inputs(
+        &self,
+        batch: &GeActBatch,
+        draws: &GeActDraws,
+        extra: Option<&ExtraActionTokens>,
+        run: impl FnOnce(
+            &GeActDit,
+            &VideoInputs,
+            &ActionInputs,
+            &Tensor,
+        ) -> Result<(Tensor, Tensor, Option<Tensor>)>,
+    ) -> Result<GeActLoss> {
         let dt = self.dit.dtype();
         let dev = self.dit.device().clone();
         let (bv, c, p, h, w) = batch.mem_latents.dims5()?;
@@ -456,18 +489,68 @@ impl GeAct {
             state,
             extra: ex,
         };
-        let (_, out) = self.dit.forward(&vi, &ai, false)?;
         let target = (eps - a0)?;
-        let loss = (out.pred.to_dtype(DType::F32)? - target.to_dtype(DType::F32)?)?
-            .sqr()?
-            .mean_all()?;
+        let (loss, pred_action, extra_hidden) = run(&self.dit, &vi, &ai, &target)?;
         Ok(GeActLoss {
             loss,
-            pred_action: out.pred,
-            extra_hidden: out.extra_hidden,
+            pred_action,
+            extra_hidden,
             noisy_latents,
             noisy_actions,
             sigma_t,
+        })
+    }
+
+    /// [`Self::training_loss`] + backward with gradient checkpointing over the blocks of both
+    /// streams; `extra_loss` reads the extra tokens' outputs, `extra_vars` (queries, head) get
+    /// gradients too. Equal to the plain backward up to float rounding.
+    pub fn training_step_checkpointed(
+        &self,
+        batch: &GeActBatch,
+        draws: &GeActDraws,
+        extra: Option<&ExtraActionTokens>,
+        extra_vars: &[Var],
+        extra_loss: Option<crate::wam::ExtraLoss>,
+    ) -> Result<crate::wam::StepOutput> {
+        let mut vars: Vec<Tensor> = self
+            .dit
+            .named_vars()
+            .iter()
+            .map(|(_, v)| v.as_tensor().clone())
+            .collect();
+        vars.extend(extra_vars.iter().map(|v| v.as_tensor().clone()));
+        let parts: std::cell::RefCell<Option<(Tensor, Option<Tensor>)>> = Default::default();
+        let store: std::cell::RefCell<Option<candle_core::backprop::GradStore>> =
+            Default::default();
+        let o = self.with_training_inputs(batch, draws, extra, |dit, vi, ai, target| {
+            let loss_of = |out: &super::model::ActionOutput| -> Result<Tensor> {
+                let l = action_loss(&out.pred, target)?;
+                let e = crate::wam::apply_extra_loss(extra_loss, out.extra_hidden.as_ref())?;
+                *parts.borrow_mut() = Some((l.detach(), e.as_ref().map(|e| e.detach())));
+                Ok(match e {
+                    Some(e) => (l + e)?,
+                    None => l,
+                })
+            };
+            let (total, out, grads) = dit.checkpointed_backward(vi, ai, &vars, &loss_of)?;
+            *store.borrow_mut() = Some(grads);
+            Ok((total, out.pred, out.extra_hidden))
+        })?;
+        let (action, extra_l) = parts
+            .into_inner()
+            .ok_or_else(|| WamError::Input("the checkpointed step computed no loss".into()))?;
+        let grads = store
+            .into_inner()
+            .ok_or_else(|| WamError::Input("the checkpointed step computed no gradient".into()))?;
+        Ok(crate::wam::StepOutput {
+            loss: o.loss,
+            streams: vec![StreamLoss {
+                name: "action",
+                value: action,
+            }],
+            extra_loss: extra_l,
+            pred_action: o.pred_action,
+            grads,
         })
     }
 
@@ -627,6 +710,21 @@ impl WorldActionModel for GeAct {
             extra_hidden: o.extra_hidden,
             pred_action: o.pred_action,
         })
+    }
+    /// With `gradient_checkpointing: true` this recomputes the blocks in the backward
+    /// ([`GeAct::training_step_checkpointed`]).
+    fn training_step(
+        &self,
+        batch: &GeActBatch,
+        draws: &GeActDraws,
+        extra: Option<&ExtraActionTokens>,
+        extra_vars: &[Var],
+        extra_loss: Option<crate::wam::ExtraLoss>,
+    ) -> Result<crate::wam::StepOutput> {
+        if !self.cfg.gradient_checkpointing {
+            return crate::wam::plain_training_step(self, batch, draws, extra, extra_loss);
+        }
+        self.training_step_checkpointed(batch, draws, extra, extra_vars, extra_loss)
     }
     fn sample_actions(
         &self,
