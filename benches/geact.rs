@@ -21,6 +21,7 @@
 //!   in %;
 //! - the 10-step Euler action sampler (`WorldActionModel::sample_actions`, B=1: the video DiT
 //!   once into the per-layer cache, then 10 action-expert steps);
+//! - with `GEACT_BENCH_CHECKPOINTING=1`, every training step uses gradient checkpointing;
 //! - peak RSS of each phase (VmHWM after resetting it through /proc/self/clear_refs) and its
 //!   growth over the RSS before the phase.
 //!
@@ -161,8 +162,14 @@ struct Ours {
 
 fn bench_config(root: &Path, g: &Geometry, runs: usize, threads: usize) -> Ours {
     let cfg_path = root.join(g.config);
-    let cfg = GeActConfig::from_yaml_str(&std::fs::read_to_string(&cfg_path).expect("config"))
+    let mut cfg = GeActConfig::from_yaml_str(&std::fs::read_to_string(&cfg_path).expect("config"))
         .expect("config");
+    // GEACT_BENCH_CHECKPOINTING=1: every training step with gradient checkpointing (the
+    // reference's training setting); compare its activation growth with a run without
+    if std::env::var("GEACT_BENCH_CHECKPOINTING").is_ok_and(|v| v == "1") {
+        cfg.gradient_checkpointing = true;
+        println!("   gradient checkpointing ON (GEACT_BENCH_CHECKPOINTING=1): the training steps recompute every block in the backward");
+    }
     let dev = Device::Cpu;
     let model = GeAct::random(&cfg, 0, &dev, DType::F32).expect("model");
     let n_params: usize = model

@@ -31,3 +31,5 @@ num_inference_steps: 10
 text_len: 128
 latent_grid: [8, 8]
 num_views: 2
+# the reference trains with gradient checkpointing (recompute every block in the backward)
+gradient_checkpointing: true

@@ -170,6 +170,10 @@ fn geact_model_configs_match_the_reference() {
         .unwrap()
     };
     let libero = read("geact_libero.yaml");
+    assert!(
+        libero.gradient_checkpointing,
+        "the reference trains with checkpointing"
+    );
     let mut dit = libero.dit.clone();
     dit.other.clear();
     assert_eq!(dit, GeActDitConfig::libero());

@@ -148,3 +148,85 @@ fn tiny_geact_trains_resumes_exports_predicts_and_serves() {
     // serve → stock openpi-client; the served chunk equals predict's
     serve_matches_predict(&python, &ex, tmp.path(), 8 * 4);
 }
+
+/// GE-Act's own text path: `encode-text --encoder t5` (the tiny T5 of tests/fixtures/t5) writes
+/// the cache, `finetune` reads it (`data.text: {kind: t5_cache}`, its masks reach the DiT's
+/// padding bias), `export` copies the dataset's embeddings, `predict` reads them back; a task
+/// without an embedding is refused naming the encode-text command.
+#[test]
+fn tiny_geact_trains_on_t5_states() {
+    let tmp = tempfile::tempdir().unwrap();
+    let cache = tmp.path().join("t5");
+    let o = bin()
+        .args([
+            "encode-text",
+            "--encoder",
+            "t5",
+            "--dataset",
+            "tests/fixtures/datasets/mw-v30-image",
+            "--text-encoder",
+            "tests/fixtures/t5/tiny",
+            "--context-len",
+            "8",
+            "--out",
+        ])
+        .arg(&cache)
+        .output()
+        .unwrap();
+    ok(&o, "encode-text --encoder t5");
+    let run = tmp.path().join("run");
+    let o = bin()
+        .args([
+            "finetune",
+            "--config",
+            "configs/robust_geact_tiny.yaml",
+            "--progress",
+            "none",
+            "--set",
+            "robust.ablation=baseline",
+            "--set",
+            "train.steps=2",
+            "--set",
+        ])
+        .arg(format!(
+            "data.text={{kind: t5_cache, dir: {}}}",
+            cache.display()
+        ))
+        .arg("--out")
+        .arg(&run)
+        .output()
+        .unwrap();
+    ok(&o, "finetune on T5 states");
+    let ex = tmp.path().join("export");
+    let o = bin()
+        .args(["export", "--checkpoint"])
+        .arg(&run)
+        .arg("--out")
+        .arg(&ex)
+        .output()
+        .unwrap();
+    ok(&o, "export");
+    let n = std::fs::read_dir(ex.join("text_embeds")).unwrap().count();
+    assert_eq!(n, 3, "the export holds the 3 tasks' T5 embeddings");
+    let o = bin()
+        .args(["predict", "--checkpoint"])
+        .arg(&ex)
+        .args(["--dataset", "tests/fixtures/datasets/mw-v30-image"])
+        .output()
+        .unwrap();
+    ok(&o, "predict");
+    let o = bin()
+        .args(["predict", "--checkpoint"])
+        .arg(&ex)
+        .args([
+            "--dataset",
+            "tests/fixtures/datasets/mw-v30-image",
+            "--prompt",
+            "a task nobody encoded",
+        ])
+        .output()
+        .unwrap();
+    assert!(!o.status.success());
+    let e = String::from_utf8_lossy(&o.stderr);
+    assert!(e.contains("encode-text --encoder t5"), "{e}");
+}
