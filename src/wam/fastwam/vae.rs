@@ -364,9 +364,15 @@ pub struct WanVaeEncoder {
     head_gamma: Tensor,
     head_conv: CausalConv3d,
     out_conv: CausalConv3d,
+    /// `[1, z, 1, 1, 1]` latent mean (Wan's [`LATENTS_MEAN`] unless replaced).
     mean: Tensor,
+    /// `[1, z, 1, 1, 1]` `1/std`, rounded to f32 (Wan's [`LATENTS_STD`] unless replaced).
     inv_std: Tensor,
     z_dim: usize,
+    /// Pixels per latent cell along H and W (`2·2^(stages−1)`, 16 for Wan2.2).
+    scale_spatial: usize,
+    /// Frames per latent frame after the first (`2^(temporal downsamples)`, 4 for Wan2.2).
+    scale_temporal: usize,
 }
 
 /// The encoder's raw outputs (for parity).
@@ -437,6 +443,7 @@ impl WanVaeEncoder {
         }
         let c = dims[n];
         let z2 = 2 * cfg.z_dim;
+        let scale_temporal = 1 << stages.iter().filter(|s| s.ft == 2).count();
         let dev = vb.device().clone();
         let inv: Vec<f32> = LATENTS_STD.iter().map(|s| 1.0 / s).collect();
         Ok(Self {
@@ -451,19 +458,76 @@ impl WanVaeEncoder {
             mean: Tensor::new(&LATENTS_MEAN, &dev)?.reshape((1, 48, 1, 1, 1))?,
             inv_std: Tensor::new(inv.as_slice(), &dev)?.reshape((1, 48, 1, 1, 1))?,
             z_dim: cfg.z_dim,
+            scale_spatial: 2 << (n - 1),
+            scale_temporal,
         })
+    }
+
+    /// Replace the latent statistics (Wan's [`LATENTS_MEAN`] / [`LATENTS_STD`]) by `mean` and
+    /// `std`, one value per latent channel: the normalisation becomes `(μ − mean)·(1/std)` with
+    /// `1/std` rounded to f32, as Wan's `scale = [mean, 1/std]` and LingBot-VA's
+    /// `normalize_latents(μ, mean, 1/std)` compute it.
+    pub fn with_latent_stats(mut self, mean: &[f32], std: &[f32]) -> crate::wam::Result<Self> {
+        let z = self.z_dim;
+        if mean.len() != z || std.len() != z {
+            return Err(WamError::Config(format!(
+                "latent statistics have {} means and {} stds; the VAE has z_dim {z}",
+                mean.len(),
+                std.len()
+            )));
+        }
+        if let Some(i) =
+            (0..z).find(|&i| !(mean[i].is_finite() && std[i] > 0.0 && std[i].is_finite()))
+        {
+            return Err(WamError::Config(format!(
+                "latent statistics of channel {i}: mean {} std {} (a finite mean and a positive finite std are needed)",
+                mean[i], std[i]
+            )));
+        }
+        let dev = self.mean.device().clone();
+        let inv: Vec<f32> = std.iter().map(|s| 1.0 / s).collect();
+        self.mean = Tensor::new(mean, &dev)?.reshape((1, z, 1, 1, 1))?;
+        self.inv_std = Tensor::new(inv.as_slice(), &dev)?.reshape((1, z, 1, 1, 1))?;
+        Ok(self)
+    }
+
+    /// Latent channels z.
+    pub fn z_dim(&self) -> usize {
+        self.z_dim
+    }
+
+    /// The normalisation of a posterior mean: `(μ − mean)·(1/std)`.
+    ///
+    /// # Shapes
+    /// `mu [B, z, T', h, w]` → same.
+    pub fn normalise(&self, mu: &Tensor) -> Result<Tensor> {
+        mu.broadcast_sub(&self.mean)?.broadcast_mul(&self.inv_std)
+    }
+
+    /// The posterior of an encode: mean (first z channels of `mu_logvar`) and log-variance
+    /// (last z, clamped to [−30, 20] as diffusers' and Wan's `DiagonalGaussianDistribution`).
+    ///
+    /// # Shapes
+    /// `[B, 2z, T', h, w]` → 2 × `[B, z, T', h, w]`.
+    pub fn posterior(&self, out: &VaeEncodeOutput) -> Result<(Tensor, Tensor)> {
+        let z = self.z_dim;
+        let mu = out.mu_logvar.narrow(1, 0, z)?;
+        let logvar = out.mu_logvar.narrow(1, z, z)?.clamp(-30f32, 20f32)?;
+        Ok((mu, logvar))
     }
 
     /// Encode pixels in [−1, 1] to normalised latents (posterior mean, deterministic).
     ///
     /// # Shapes
     /// `video [B, 3, T, H, W]` with `T ≡ 1 (mod 4)`, H, W divisible by 16
-    /// → latents `[B, z, 1 + (T−1)/4, H/16, W/16]`.
+    /// → latents `[B, z, 1 + (T−1)/4, H/16, W/16]` (4 and 16 are Wan2.2's factors; a config
+    /// with other stages has its own).
     pub fn encode(&self, video: &Tensor) -> Result<VaeEncodeOutput> {
         let (b, c, t, h, w) = video.dims5()?;
-        if c != 3 || h % 16 != 0 || w % 16 != 0 || (t - 1) % 4 != 0 {
+        let (fs, ft) = (self.scale_spatial, self.scale_temporal);
+        if c != 3 || t == 0 || h % fs != 0 || w % fs != 0 || (t - 1) % ft != 0 {
             candle_core::bail!(
-                "VAE input [{b}, {c}, {t}, {h}, {w}] must be [B, 3, T, H, W] with T ≡ 1 (mod 4) and H, W divisible by 16"
+                "VAE input [{b}, {c}, {t}, {h}, {w}] must be [B, 3, T, H, W] with T ≡ 1 (mod {ft}) and H, W divisible by {fs}"
             );
         }
         // pixel patchify 2x2: channel c*4 + r*2 + q (q = row offset, r = column offset)
@@ -490,8 +554,7 @@ impl WanVaeEncoder {
             .head_conv
             .forward(&rms_norm_cf(&x, &self.head_gamma)?.silu()?)?;
         let mu_logvar = self.out_conv.forward(&encoder_out)?;
-        let mu = mu_logvar.narrow(1, 0, self.z_dim)?;
-        let latents = mu.broadcast_sub(&self.mean)?.broadcast_mul(&self.inv_std)?;
+        let latents = self.normalise(&mu_logvar.narrow(1, 0, self.z_dim)?)?;
         Ok(VaeEncodeOutput {
             encoder_out,
             mu_logvar,
