@@ -21,6 +21,7 @@ pub mod robust_fixture;
 pub mod stats;
 pub mod train;
 pub mod vae;
+pub mod vae_diffusers;
 pub mod video_dit;
 
 use std::collections::{BTreeMap, HashMap};
