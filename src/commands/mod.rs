@@ -32,9 +32,9 @@ pub struct Cli {
 enum Command {
     /// Run the frozen DINOv3 teacher over a LeRobot dataset and write its CLS targets.
     ExtractTargets(extract_targets::ExtractTargetsArgs),
-    /// Embed task strings with FastWAM's umT5 text encoder into the reference's cache format.
+    /// Embed task strings with umT5 (FastWAM) or T5-v1.1 (GE-Act, --encoder t5) into a text cache.
     EncodeText(encode_text::EncodeTextArgs),
-    /// Post-train a WAM with L_WAM + λ_align·L_align (or an ablation); exact --resume.
+    /// Post-train a WAM (model.family: fastwam, geact) with L_WAM + λ_align·L_align (or an ablation); exact --resume.
     Finetune(finetune::FinetuneArgs),
     /// Write the inference checkpoint: the WAM + queries, without the alignment head or training state.
     Export(export::ExportArgs),
