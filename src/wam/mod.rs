@@ -17,6 +17,7 @@
 pub mod fastwam;
 pub mod flow_matching;
 pub mod geact;
+pub mod lingbotva;
 pub mod parity;
 
 use std::collections::{BTreeMap, HashMap};

@@ -1,0 +1,22 @@
+//! LingBot-VA (Robbyant/lingbot-va at commit 58c2ae5, the "shared backbone" release: one
+//! Wan2.2-TI2V-5B-sized DiT whose 30 blocks run the video latent tokens and the action tokens
+//! of one packed, block-causally masked sequence), specified in shared/lingbotva/ARCHITECTURE.md.
+//! It loads the diffusers `transformer/` directory the reference trains and saves.
+//!
+//! - [`config`]: the transformer's `config.json`, its validation, the key list.
+//! - [`sequence`]: the packed training sequence, its ID vectors and the dense masks, RoPE grid
+//!   positions (Robust-WAM's queries sit in the noisy-action segment, §16).
+//! - [`model`]: the DiT and its training forward.
+//! - [`checkpoint`]: the diffusers directory format, strict keys, export back to it.
+//! - [`train`]: the flow-matching tables, the training step's noising and its loss (§8, §9).
+//! - [`fixture`]: the reference's fixture cases.
+
+pub mod checkpoint;
+pub mod config;
+pub mod fixture;
+pub mod model;
+pub mod sequence;
+pub mod train;
+
+pub use config::LingBotVaConfig;
+pub use model::{LingBotVaDit, Queries, TrainForward, TrainInputs};
