@@ -25,7 +25,7 @@ pub fn timestep_sinusoid(ts: &[f32], dim: usize, dev: &Device) -> CResult<Tensor
     let half = dim / 2;
     let c = -(10000f64.ln()) as f32;
     let omega: Vec<f32> = (0..half)
-        .map(|j| (((c * j as f32) / half as f32) as f64).exp() as f32)
+        .map(|j| ((c * j as f32) / half as f32).exp())
         .collect();
     let mut out = Vec::with_capacity(ts.len() * dim);
     for &t in ts {
