@@ -27,7 +27,8 @@ use crate::wam::fastwam::robust_fixture::ROBUST_CASES;
 pub enum Family {
     /// umT5 when the directory holds `cases.safetensors`, `model.safetensors`, `prompts.json`
     /// and `tokenizer/`; GE-Act when `checkpoint/config.json` names
-    /// `LTXVideoTransformer3DModel`; FastWAM otherwise.
+    /// `LTXVideoTransformer3DModel`; LingBot-VA when `checkpoint/transformer/config.json` names
+    /// `WanTransformer3DModel`; FastWAM otherwise.
     Auto,
     /// FastWAM / Robust-WAM cases (`fastwam_weights.safetensors`, `<case>.json`, ...).
     Fastwam,
@@ -36,6 +37,9 @@ pub enum Family {
     /// GE-Act cases (`checkpoint/` written by `LTXVideoTransformer3DModel.save_pretrained`,
     /// `<case>.json`, `<case>.safetensors`).
     Geact,
+    /// LingBot-VA cases (`checkpoint/transformer/` written by `WanTransformer3DModel`,
+    /// `<case>.json`, `<case>.safetensors`); the VAE case runs in tests/lingbotva_vae.rs.
+    Lingbotva,
 }
 
 /// Arguments of `robust-wam parity`.
@@ -52,7 +56,7 @@ pub struct ParityArgs {
     /// Case. FastWAM: mot_forward, training_loss, action_sampling, vae_encode,
     /// robust_training_loss, robust_ablation_no_temporal_pe. GE-Act: joint_forward,
     /// training_loss, robust_training_loss, action_sampling (`all`: those whose files are
-    /// present). umT5: pad128, short, long, prompts, buckets, cache. `all` runs every built
+    /// present). LingBot-VA: joint_forward, training_loss, robust_training_loss. umT5: pad128, short, long, prompts, buckets, cache. `all` runs every built
     /// case of the family.
     #[arg(long, default_value = "all")]
     pub case: String,
@@ -80,6 +84,9 @@ pub fn run(args: ParityArgs) -> anyhow::Result<()> {
         Family::Auto if crate::wam::geact::fixture::is_geact_fixture(&args.fixture_dir) => {
             Family::Geact
         }
+        Family::Auto if crate::wam::lingbotva::fixture::is_lingbotva_fixture(&args.fixture_dir) => {
+            Family::Lingbotva
+        }
         Family::Auto => Family::Fastwam,
         f => f,
     };
@@ -92,6 +99,7 @@ pub fn run(args: ParityArgs) -> anyhow::Result<()> {
     match family {
         Family::Umt5 => run_umt5(&args, &device),
         Family::Geact => run_geact(&args, &device),
+        Family::Lingbotva => run_lingbotva(&args, &device),
         _ => run_fastwam(&args, &device),
     }
 }
@@ -128,6 +136,34 @@ fn run_geact(args: &ParityArgs, device: &Device) -> anyhow::Result<()> {
     println!("GE-Act fixture {}", args.fixture_dir.display());
     report_cases(args, &cases, |case| {
         gf::run_case(&args.fixture_dir, case, args.tolerance, device).map_err(anyhow::Error::from)
+    })
+}
+
+fn run_lingbotva(args: &ParityArgs, device: &Device) -> anyhow::Result<()> {
+    use crate::wam::lingbotva::fixture as lf;
+    let present = |c: &&&str| args.fixture_dir.join(format!("{c}.json")).is_file();
+    let cases: Vec<&str> = if args.case == "all" {
+        lf::CASES.iter().filter(present).copied().collect()
+    } else if lf::CASES.contains(&args.case.as_str()) {
+        vec![args.case.as_str()]
+    } else {
+        anyhow::bail!(
+            "unknown LingBot-VA parity case `{}`; built: {}, all (action_sampling is not built \
+             yet; vae_encode runs in tests/lingbotva_vae.rs)",
+            args.case,
+            lf::CASES.join(", ")
+        )
+    };
+    if cases.is_empty() {
+        anyhow::bail!(
+            "{} holds none of the LingBot-VA cases ({})",
+            args.fixture_dir.display(),
+            lf::CASES.join(", ")
+        );
+    }
+    println!("LingBot-VA fixture {}", args.fixture_dir.display());
+    report_cases(args, &cases, |case| {
+        lf::run_case(&args.fixture_dir, case, args.tolerance, device).map_err(anyhow::Error::from)
     })
 }
 
