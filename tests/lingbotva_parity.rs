@@ -180,3 +180,28 @@ fn checkpoint_is_strict_and_round_trips() {
     }
     std::fs::remove_dir_all(&tmp).ok();
 }
+
+/// `robust-wam parity --fixture-dir tests/fixtures/lingbotva` detects the layout and passes
+/// every built case.
+#[test]
+fn parity_cli_detects_lingbotva_and_passes() {
+    let out = std::process::Command::new(env!("CARGO_BIN_EXE_robust-wam"))
+        .args(["parity", "--fixture-dir"])
+        .arg(dir())
+        .output()
+        .unwrap();
+    let stdout = String::from_utf8_lossy(&out.stdout);
+    assert!(
+        out.status.success(),
+        "{stdout}\n{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    assert!(stdout.contains("LingBot-VA fixture"), "{stdout}");
+    for case in ["joint_forward", "training_loss", "robust_training_loss"] {
+        assert!(
+            stdout.contains(&format!("case {case} ")),
+            "{case}: {stdout}"
+        );
+    }
+    assert_eq!(stdout.matches("PASS").count(), 3, "{stdout}");
+}
