@@ -14,6 +14,7 @@
 //! LingBot-VA: a fractional frame id), and places the extra tokens in its own attention pattern
 //! with the rows/columns of the action stream.
 
+pub mod diffusers;
 pub mod fastwam;
 pub mod flow_matching;
 pub mod geact;

@@ -44,9 +44,9 @@ use crate::wam::{Result, WamError};
 /// The config file of a diffusers VAE folder.
 pub const CONFIG_FILE: &str = "config.json";
 /// The single weights file of a diffusers VAE folder.
-pub const WEIGHTS_FILE: &str = "diffusion_pytorch_model.safetensors";
+pub const WEIGHTS_FILE: &str = crate::wam::diffusers::WEIGHTS;
 /// The index of a sharded diffusers VAE folder.
-pub const WEIGHTS_INDEX_FILE: &str = "diffusion_pytorch_model.safetensors.index.json";
+pub const WEIGHTS_INDEX_FILE: &str = crate::wam::diffusers::INDEX;
 
 /// A diffusers `AutoencoderKLWan` `config.json`, as far as the encoder reads it.
 #[derive(Debug, Clone, PartialEq)]
@@ -421,22 +421,7 @@ fn check_shapes(
 
 /// The safetensors files of a diffusers VAE folder (single file or sharded index).
 fn weight_files(dir: &Path) -> Result<Vec<PathBuf>> {
-    let single = dir.join(WEIGHTS_FILE);
-    if single.is_file() {
-        return Ok(vec![single]);
-    }
-    let index = dir.join(WEIGHTS_INDEX_FILE);
-    if !index.is_file() {
-        return Err(WamError::Checkpoint {
-            path: dir.display().to_string(),
-            msg: format!("no {WEIGHTS_FILE} and no {WEIGHTS_INDEX_FILE} in the VAE folder"),
-        });
-    }
-    let shards = crate::util::index_shard_names(&index).map_err(|msg| WamError::Checkpoint {
-        path: index.display().to_string(),
-        msg,
-    })?;
-    Ok(shards.into_iter().map(|s| dir.join(s)).collect())
+    crate::wam::diffusers::weight_files(dir, "a diffusers VAE folder")
 }
 
 impl WanVaeEncoder {

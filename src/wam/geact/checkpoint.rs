@@ -18,22 +18,12 @@ use super::config::GeActDitConfig;
 use super::model::GeActDit;
 use crate::wam::{Result, WamError};
 
-/// The single-file weights name.
-pub const WEIGHTS: &str = "diffusion_pytorch_model.safetensors";
-/// The sharded index name.
-pub const INDEX: &str = "diffusion_pytorch_model.safetensors.index.json";
+pub use crate::wam::diffusers::{INDEX, WEIGHTS};
 
 fn io(path: &Path, source: std::io::Error) -> WamError {
     WamError::Io {
         path: path.display().to_string(),
         source,
-    }
-}
-
-fn ck(path: &Path, msg: impl Into<String>) -> WamError {
-    WamError::Checkpoint {
-        path: path.display().to_string(),
-        msg: msg.into(),
     }
 }
 
@@ -47,41 +37,12 @@ pub fn read_config(dir: &Path) -> Result<GeActDitConfig> {
 /// The safetensors files of a checkpoint directory: the single file, or every shard the index
 /// names (each once, in index order).
 pub fn weight_files(dir: &Path) -> Result<Vec<PathBuf>> {
-    let single = dir.join(WEIGHTS);
-    if single.is_file() {
-        return Ok(vec![single]);
-    }
-    let ip = dir.join(INDEX);
-    if !ip.is_file() {
-        return Err(ck(
-            dir,
-            format!(
-                "neither {WEIGHTS} nor {INDEX} is there: is this a GE-Act transformer directory?"
-            ),
-        ));
-    }
-    let shards = crate::util::index_shard_names(&ip).map_err(|m| ck(&ip, m))?;
-    Ok(shards.iter().map(|s| dir.join(s)).collect())
+    crate::wam::diffusers::weight_files(dir, "a GE-Act transformer directory")
 }
 
 /// Read every tensor of a checkpoint directory (or of one `.safetensors` file) on the CPU.
 pub fn read_tensors(path: &Path) -> Result<HashMap<String, Tensor>> {
-    let files = if path.is_dir() {
-        weight_files(path)?
-    } else {
-        vec![path.to_path_buf()]
-    };
-    let mut all = HashMap::new();
-    for f in files {
-        let t = candle_core::safetensors::load(&f, &Device::Cpu)
-            .map_err(|e| ck(&f, format!("cannot read safetensors: {e}")))?;
-        for (k, v) in t {
-            if all.insert(k.clone(), v).is_some() {
-                return Err(ck(&f, format!("tensor `{k}` is in two shards")));
-            }
-        }
-    }
-    Ok(all)
+    crate::wam::diffusers::read_tensors(path, "a GE-Act transformer directory")
 }
 
 /// The config of a checkpoint directory with the action-expert settings filled from `model`
@@ -135,7 +96,6 @@ pub fn save_dir(
     tensors: &BTreeMap<String, Tensor>,
     dir: &Path,
 ) -> Result<()> {
-    std::fs::create_dir_all(dir).map_err(|e| io(dir, e))?;
     let mut c = cfg.clone();
     c.other
         .entry("_class_name".into())
@@ -144,15 +104,5 @@ pub fn save_dir(
         .entry("_diffusers_version".into())
         .or_insert_with(|| "0.32.0".into());
     let text = serde_json::to_string_pretty(&c).map_err(|e| WamError::Config(e.to_string()))?;
-    let cp = dir.join("config.json");
-    crate::util::atomic_write(&cp, text.as_bytes()).map_err(|e| io(&cp, e))?;
-    let wp = dir.join(WEIGHTS);
-    let cpu: Vec<(String, Tensor)> = tensors
-        .iter()
-        .map(|(k, t)| Ok((k.clone(), t.to_device(&Device::Cpu)?)))
-        .collect::<Result<_>>()?;
-    let meta: HashMap<String, String> = [("format".to_string(), "pt".to_string())].into();
-    crate::util::write_safetensors(&wp, cpu.iter().map(|(k, t)| (k.as_str(), t)), Some(meta))
-        .map_err(|e| io(&wp, e))?;
-    Ok(())
+    crate::wam::diffusers::write_dir(dir, &text, tensors)
 }

@@ -43,10 +43,10 @@ pub const LOGVAR_RANGE: (f64, f64) = (-30.0, 20.0);
 pub const RMS_EPS: f64 = 1e-8;
 
 /// The weights file of a diffusers VAE folder.
-pub const WEIGHTS_FILE: &str = "diffusion_pytorch_model.safetensors";
+pub const WEIGHTS_FILE: &str = crate::wam::diffusers::WEIGHTS;
 
 /// The index of a sharded diffusers VAE folder.
-pub const WEIGHTS_INDEX_FILE: &str = "diffusion_pytorch_model.safetensors.index.json";
+pub const WEIGHTS_INDEX_FILE: &str = crate::wam::diffusers::INDEX;
 
 /// The encoder part of a diffusers `AutoencoderKLLTXVideo` `config.json`. Keys the encoder
 /// does not read (the decoder's, `_class_name`, …) are accepted and ignored; missing keys take
@@ -580,22 +580,7 @@ pub struct LtxVaeEncoder {
 
 /// The safetensors files of a diffusers VAE folder (single file or sharded index).
 fn weight_files(dir: &Path) -> Result<Vec<PathBuf>> {
-    let single = dir.join(WEIGHTS_FILE);
-    if single.is_file() {
-        return Ok(vec![single]);
-    }
-    let index = dir.join(WEIGHTS_INDEX_FILE);
-    if !index.is_file() {
-        return Err(WamError::Checkpoint {
-            path: dir.display().to_string(),
-            msg: format!("no {WEIGHTS_FILE} and no {WEIGHTS_INDEX_FILE} in the VAE folder"),
-        });
-    }
-    let shards = crate::util::index_shard_names(&index).map_err(|msg| WamError::Checkpoint {
-        path: index.display().to_string(),
-        msg,
-    })?;
-    Ok(shards.into_iter().map(|s| dir.join(s)).collect())
+    crate::wam::diffusers::weight_files(dir, "a diffusers VAE folder")
 }
 
 impl LtxVaeEncoder {
