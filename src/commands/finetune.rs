@@ -26,6 +26,24 @@ use crate::wam::WorldActionModel;
 
 pub use crate::wam::fastwam::train::{checkpoint_file, CHECKPOINT_FILE_NAMES};
 
+/// `$body` with `$F` the [`TrainFamily`] of `model.family` (`$family`): the one place the CLI
+/// maps a family name to its implementation (`FinetuneConfig::validate` has refused unknown
+/// names before any of these run; the default family is FastWAM).
+macro_rules! with_family {
+    ($family:expr, $F:ident => $body:expr) => {
+        match $family {
+            "geact" => {
+                type $F = GeActFamily;
+                $body
+            }
+            _ => {
+                type $F = FastWamFamily;
+                $body
+            }
+        }
+    };
+}
+
 /// Arguments of `robust-wam finetune`.
 #[derive(Debug, Args)]
 pub struct FinetuneArgs {
@@ -102,10 +120,7 @@ fn run_inner(args: FinetuneArgs) -> anyhow::Result<()> {
         return Ok(());
     }
     cfg.validate()?;
-    match cfg.model.family.as_str() {
-        "geact" => run_family::<GeActFamily>(args, cfg),
-        _ => run_family::<FastWamFamily>(args, cfg),
-    }
+    with_family!(cfg.model.family.as_str(), F => run_family::<F>(args, cfg))
 }
 
 fn run_family<F: TrainFamily>(args: FinetuneArgs, mut cfg: FinetuneConfig) -> anyhow::Result<()>
@@ -423,10 +438,7 @@ pub fn model_facts(cfg: &FinetuneConfig, path: &Path) -> anyhow::Result<crate::w
             F::read_config(&text).with_context(|| format!("model config {}", path.display()))?;
         Ok(F::facts(&m, cfg))
     }
-    match cfg.model.family.as_str() {
-        "geact" => facts::<GeActFamily>(cfg, path),
-        _ => facts::<FastWamFamily>(cfg, path),
-    }
+    with_family!(cfg.model.family.as_str(), F => facts::<F>(cfg, path))
 }
 
 /// Read the run's model config with its family and run every check that needs no data or
@@ -443,10 +455,7 @@ pub fn check_model(cfg: &FinetuneConfig) -> anyhow::Result<crate::wam::ModelFact
         F::validate(&m, cfg)?;
         Ok(facts)
     }
-    match cfg.model.family.as_str() {
-        "geact" => check::<GeActFamily>(cfg),
-        _ => check::<FastWamFamily>(cfg),
-    }
+    with_family!(cfg.model.family.as_str(), F => check::<F>(cfg))
 }
 
 /// A finetune config's base model (its checkpoint or the seeded random init, f32) with its VAE
@@ -481,10 +490,7 @@ pub fn base_policy_model(
             dim,
         ))
     }
-    match cfg.model.family.as_str() {
-        "geact" => base::<GeActFamily>(cfg, device),
-        _ => base::<FastWamFamily>(cfg, device),
-    }
+    with_family!(cfg.model.family.as_str(), F => base::<F>(cfg, device))
 }
 
 /// `data.stats` read by the run's family (its own statistics file format).
@@ -494,19 +500,13 @@ pub fn read_stats_of(
     action_dim: usize,
     state_dim: usize,
 ) -> anyhow::Result<(crate::policy::MinMax, crate::policy::MinMax)> {
-    match cfg.model.family.as_str() {
-        "geact" => GeActFamily::read_stats(path, action_dim, state_dim),
-        _ => FastWamFamily::read_stats(path, action_dim, state_dim),
-    }
+    with_family!(cfg.model.family.as_str(), F => F::read_stats(path, action_dim, state_dim))
 }
 
 /// The run's VAE (absolute, or resolved from a hub id) and architecture, as its family reads
 /// `model.vae` and `model.vae_config`.
 pub fn vae_of(cfg: &FinetuneConfig) -> anyhow::Result<VaeRef> {
-    match cfg.model.family.as_str() {
-        "geact" => GeActFamily::vae(cfg),
-        _ => FastWamFamily::vae(cfg),
-    }
+    with_family!(cfg.model.family.as_str(), F => F::vae(cfg))
 }
 
 /// The run's text source as a [`TextSpec`] (`text_dim` = the model's text width).
